@@ -1,0 +1,38 @@
+"""The three controllers, and the one place that builds the right one for an iteration."""
+
+from __future__ import annotations
+
+from ildmpc.controllers.base import SOLVED, RobotController, SolveResult
+from ildmpc.controllers.dmpc import DMPCController
+from ildmpc.controllers.ildmpc import ILDMPCController
+from ildmpc.controllers.rmpc import RMPCController
+from ildmpc.iteration import IterationSpec
+from ildmpc.learning import RobotLearner
+from ildmpc.model import nominal_model
+from ildmpc.scenario import Scenario
+
+__all__ = [
+    "SOLVED",
+    "DMPCController",
+    "ILDMPCController",
+    "RMPCController",
+    "RobotController",
+    "SolveResult",
+    "make_controller",
+]
+
+
+def make_controller(
+    scenario: Scenario, robot: int, spec: IterationSpec, learner: RobotLearner
+) -> RobotController:
+    """Robot `robot`'s controller for iteration `spec`, from its own memory only."""
+    if spec.controller == "ildmpc":
+        model, safe_set, offsets = learner.learn()
+        return ILDMPCController(scenario, robot, model, safe_set=safe_set, offsets=offsets)
+    model = nominal_model(scenario.robots[robot], scenario.dt)
+    weight = float(spec.params.get("input_weight", scenario.controller.input_weights[0]))
+    if spec.controller == "dmpc":
+        return DMPCController(scenario, robot, model, input_weight=weight)
+    if spec.controller == "rmpc":
+        return RMPCController(scenario, robot, model, input_weight=weight)
+    raise ValueError(f"unknown controller {spec.controller!r}")

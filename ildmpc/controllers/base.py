@@ -1,0 +1,171 @@
+"""What every controller shares: horizons, neighbour predictions, timing, failure handling.
+
+A controller declares its problem for a horizon length N (`_build`) and how one sample
+fills it in (`_solve`); this base owns the rest. A solve never raises and never returns an
+unusable input: a failed or inaccurate solve is a status on the result, and the input it
+carries is then the previous plan's next input (or zero), inside the bounds.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ildmpc.model import INPUT_DIM, LinearModel
+from ildmpc.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+SOLVED = "solved"
+_ZERO_STATE = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One sample's decision: the input to apply now and the plan behind it."""
+
+    u: FloatArray  # (2,) the first input, always finite and within ±u_max
+    u_plan: FloatArray  # (N, 2) the whole planned input sequence
+    rho_plan: FloatArray  # (N+1,) ρ(k|k) … ρ(k+N|k), the plan broadcast to neighbours
+    x_plan: FloatArray  # (N+1, 3) predicted states, X(k|k) first
+    status: str  # SOLVED, or the solver's word for what went wrong
+    solve_ms: float
+    terminal_residual: float = 0.0  # ‖X(k+N|k) − target, ρ(k+N|k) − target‖∞
+    cost: float = float("nan")
+
+    @property
+    def success(self) -> bool:
+        return self.status == SOLVED
+
+
+@dataclass
+class RawSolution:
+    """What a concrete controller hands back to the base class."""
+
+    u_plan: FloatArray  # (N, 2)
+    status: str
+    terminal_residual: float = 0.0
+    cost: float = float("nan")
+
+
+class RobotController(ABC):
+    """One robot's receding-horizon controller; it sees only its own state and its
+    neighbours' predicted path parameters."""
+
+    name: str = "controller"
+
+    def __init__(self, scenario: Scenario, robot: int, model: LinearModel) -> None:
+        self.scenario = scenario
+        self.robot = robot
+        self.spec = scenario.robots[robot]
+        self.model = model
+        self.neighbours = scenario.neighbours(robot)
+        self.rho_ref = np.array([scenario.rho_ref[robot, j] for j in self.neighbours])
+        self.u_max = scenario.u_max
+        self._problems: dict[int, Any] = {}
+        self._last_plan: FloatArray | None = None
+        self._warned: set[str] = set()
+
+    # ------------------------------------------------------------------ interface
+
+    def horizon(self, k: int) -> int:
+        """N = min(M, T − k): the horizon shrinks at the end of an iteration."""
+        return min(self.scenario.horizon, self.scenario.samples - k)
+
+    def reset(self) -> None:
+        """Forget the last plan (the start of an iteration)."""
+        self._last_plan = None
+
+    def solve(
+        self, k: int, x: FloatArray, rho: float, neighbour_rho: Mapping[int, FloatArray]
+    ) -> SolveResult:
+        """Decide U(k). neighbour_rho[j] predicts ρ_j(t) for t = k … k+N (at least)."""
+        n_h = self.horizon(k)
+        problem = self._problems.get(n_h)
+        if problem is None:
+            problem = self._problems[n_h] = self._build(n_h)
+        targets = np.zeros(n_h + 1)  # Σ_j (ρ_j(t) + ρ_ij^r), t = k … k+N
+        for j, ref in zip(self.neighbours, self.rho_ref, strict=True):
+            targets += neighbour_rho[j][: n_h + 1] + ref
+        start = time.perf_counter()
+        try:
+            raw = self._solve(problem, k, n_h, x, rho, targets)
+        except (ValueError, ArithmeticError) as exc:  # a solver refusing its data
+            raw = RawSolution(np.zeros((n_h, INPUT_DIM)), f"error: {exc}")
+        solve_ms = (time.perf_counter() - start) * 1e3
+        u_plan = raw.u_plan
+        status = raw.status
+        usable = status.startswith(SOLVED)  # "solved" or "solved inaccurate"
+        if usable and not np.all(np.isfinite(u_plan)):
+            status, usable = "non-finite solution", False
+        if not usable:
+            u_plan = self._fallback_plan(n_h)
+            self._warn_once(status)
+        # The solvers meet the bounds to their tolerance; the plant gets them exactly.
+        u_plan = np.clip(u_plan, -self.u_max, self.u_max)
+        x_plan, rho_plan = self._rollout(k, x, rho, u_plan)
+        self._last_plan = u_plan
+        return SolveResult(
+            u=u_plan[0].copy(),
+            u_plan=u_plan,
+            rho_plan=rho_plan,
+            x_plan=x_plan,
+            status=status,
+            solve_ms=solve_ms,
+            terminal_residual=raw.terminal_residual,
+            cost=raw.cost,
+        )
+
+    # ------------------------------------------------------------------ for subclasses
+
+    @abstractmethod
+    def _build(self, n_h: int) -> Any:
+        """Set up the problem for horizon length n_h, once."""
+
+    @abstractmethod
+    def _solve(
+        self, problem: Any, k: int, n_h: int, x: FloatArray, rho: float, targets: FloatArray
+    ) -> RawSolution:
+        """Fill the problem's data for sample k and solve it."""
+
+    def _rollout(
+        self, k: int, x: FloatArray, rho: float, u_plan: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Predicted states and path parameters along u_plan, with the controller's model."""
+        n_h = len(u_plan)
+        xs = np.empty((n_h + 1, 3))
+        rhos = np.empty(n_h + 1)
+        xs[0], rhos[0] = x, rho
+        for t in range(n_h):
+            xs[t + 1], rhos[t + 1] = self.model.step(xs[t], float(rhos[t]), u_plan[t])
+            xs[t + 1] += self.prediction_offset(k + t)
+        return xs, rhos
+
+    def prediction_offset(self, s: int) -> FloatArray:
+        """A learned additive term of the prediction model at sample s (none by default)."""
+        return _ZERO_STATE
+
+    # ------------------------------------------------------------------ helpers
+
+    def _fallback_plan(self, n_h: int) -> FloatArray:
+        plan = np.zeros((n_h, INPUT_DIM))
+        if self._last_plan is not None and len(self._last_plan) > 1:
+            tail = self._last_plan[1 : n_h + 1]
+            plan[: len(tail)] = tail
+        return plan
+
+    def _warn_once(self, status: str) -> None:
+        key = status.split(":")[0]
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(
+                "robot %d (%s): solve %s; using the shifted plan", self.robot + 1, self.name, status
+            )

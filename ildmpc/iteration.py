@@ -1,0 +1,67 @@
+"""The iteration schedule: which run comes next, what it seeds, and when learning stops.
+
+ILDMPC starts from feasible data (the paper's "two groups of feasible data", §III-B): one
+DMPC run per input weight of the scenario, of kind "initial". Its learning iterations
+follow, until `iterations` of them have run or Φ has converged (relative change below the
+scenario's tolerance). A non-learning controller runs once: it does the same thing every
+iteration, so one run is all it has to say.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from ildmpc.memory import INITIAL, LEARNING, Iteration
+from ildmpc.scenario import Scenario
+
+CONTROLLERS = ("ildmpc", "dmpc", "rmpc")
+
+
+@dataclass(frozen=True)
+class IterationSpec:
+    q: int
+    kind: str  # INITIAL or LEARNING
+    controller: str  # the controller that runs this iteration: dmpc, rmpc or ildmpc
+    params: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    scenario: Scenario
+    controller: str
+    iterations: int  # learning iterations (ILDMPC); ignored by dmpc and rmpc
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}")
+
+    def initial_runs(self) -> list[IterationSpec]:
+        weights = self.scenario.controller.input_weights
+        if self.controller == "ildmpc":
+            return [
+                IterationSpec(q, INITIAL, "dmpc", {"input_weight": w})
+                for q, w in enumerate(weights)
+            ]
+        return [IterationSpec(0, INITIAL, self.controller, {"input_weight": weights[0]})]
+
+    def next(self, done: Sequence[Iteration]) -> IterationSpec | None:
+        """The iteration to run after `done`, or None when the run is over."""
+        initial = self.initial_runs()
+        q = len(done)
+        if q < len(initial):
+            return initial[q]
+        if self.controller != "ildmpc":
+            return None
+        learned = q - len(initial)
+        if learned >= self.iterations or self.converged(done):
+            return None
+        return IterationSpec(q, LEARNING, "ildmpc")
+
+    def converged(self, done: Sequence[Iteration]) -> bool:
+        """Φ's relative change between the last two learning iterations is below tolerance."""
+        learning = [it for it in done if it.kind == LEARNING]
+        if len(learning) < 2:
+            return False
+        before, last = learning[-2].phi, learning[-1].phi
+        return abs(last - before) <= self.scenario.tolerance * max(abs(before), 1e-300)

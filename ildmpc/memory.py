@@ -1,0 +1,99 @@
+"""The iteration memory: what one iteration left behind, per robot and for the fleet.
+
+These are the objects that the simulator produces, the orchestrator stores in SQLite and
+serves to the agents, and the learning step reads. Arrays are numpy; the wire and the store
+turn them into lists of floats at their boundary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ildmpc.metrics import cost_to_go, stage_costs
+from ildmpc.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+INITIAL = "initial"
+LEARNING = "learning"
+
+
+@dataclass
+class RobotTrajectory:
+    """Robot i's realised iteration: T+1 states and path parameters, T inputs."""
+
+    x: FloatArray  # (T+1, 3)
+    rho: FloatArray  # (T+1,)
+    u: FloatArray  # (T, 2)
+    solve_ms: FloatArray  # (T,) wall time of each solve
+    terminal_residual: FloatArray  # (T,) ‖terminal-constraint slack‖∞ (0 without one)
+    failed_solves: int = 0  # solves whose status was not "solved" (a fallback input ran)
+    stale_plans: int = 0  # neighbour plans that had not arrived in time (shifted instead)
+    held_commands: int = 0  # samples at which the plant held this robot's last command
+    messages_rejected: int = 0
+
+    @classmethod
+    def empty(cls, samples: int) -> RobotTrajectory:
+        return cls(
+            x=np.zeros((samples + 1, 3)),
+            rho=np.zeros(samples + 1),
+            u=np.zeros((samples, 2)),
+            solve_ms=np.zeros(samples),
+            terminal_residual=np.zeros(samples),
+        )
+
+    @property
+    def messages_lost(self) -> int:
+        return self.stale_plans + self.held_commands
+
+
+@dataclass
+class Iteration:
+    """One finished iteration of the fleet, with Φ computed on the realised trajectories."""
+
+    q: int
+    kind: str  # INITIAL (a feasible run that seeds the memory) or LEARNING
+    controller: str  # "dmpc", "rmpc" or "ildmpc"
+    robots: list[RobotTrajectory]
+    phi_per_robot: FloatArray = field(default_factory=lambda: np.zeros(0))
+    cost_to_go: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))  # (n, T+1)
+    params: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def phi(self) -> float:
+        return float(np.sum(self.phi_per_robot))
+
+    def evaluate(self, scenario: Scenario) -> Iteration:
+        """Fill Φ_i and each robot's cost-to-go from the realised trajectories."""
+        x = np.stack([r.x for r in self.robots])
+        rho = np.stack([r.rho for r in self.robots])
+        stage = stage_costs(scenario, x, rho)
+        self.phi_per_robot = stage.sum(axis=-1)
+        self.cost_to_go = cost_to_go(stage)
+        return self
+
+    def robot_memory(self, i: int) -> StoredIteration:
+        r = self.robots[i]
+        return StoredIteration(
+            q=self.q,
+            x=r.x,
+            rho=r.rho,
+            u=r.u,
+            cost_to_go=self.cost_to_go[i],
+            phi=float(self.phi_per_robot[i]),
+        )
+
+
+@dataclass(frozen=True)
+class StoredIteration:
+    """What robot i keeps of iteration q: its own trajectory and its own cost-to-go."""
+
+    q: int
+    x: FloatArray  # (T+1, 3)
+    rho: FloatArray  # (T+1,)
+    u: FloatArray  # (T, 2)
+    cost_to_go: FloatArray  # (T+1,) Σ_{s≥t} Ψ_i, neighbours' realised ρ included
+    phi: float  # Φ_i^q = cost_to_go[0]

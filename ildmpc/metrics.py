@@ -1,0 +1,60 @@
+"""Performance measures: the stage cost Ψ, the iteration performance Φ (algorithm.md §3),
+and the step-response figures of the compare table."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ildmpc.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+
+def stage_costs(scenario: Scenario, x: FloatArray, rho: FloatArray) -> FloatArray:
+    """Ψ_i(X_i(k), ρ(k)) = ‖X_i(k)‖² + Σ_{j∈N_i} (ρ_i − ρ_j − ρ_ij^r)², shape (n, K).
+
+    x has shape (n, K, 3) and rho (n, K): the realised trajectories of every robot, so
+    that each robot's coupling term uses its neighbours' realised path parameters.
+    """
+    own = np.sum(x**2, axis=-1)
+    diff = rho[:, None, :] - rho[None, :, :] - scenario.rho_ref[:, :, None]  # (i, j, k)
+    coupling = np.sum(scenario.adjacency[:, :, None] * diff**2, axis=1)
+    return own + coupling
+
+
+def cost_to_go(stage: FloatArray) -> FloatArray:
+    """Q(t) = Σ_{s=t}^{T} Ψ(s) along the last axis (Learning MPC's cost-to-go)."""
+    return np.flip(np.cumsum(np.flip(stage, axis=-1), axis=-1), axis=-1)
+
+
+def iteration_performance(scenario: Scenario, x: FloatArray, rho: FloatArray) -> FloatArray:
+    """Φ_i^q = Σ_{k=0}^{T} Ψ_i, shape (n,); the total Φ^q is its sum."""
+    return stage_costs(scenario, x, rho).sum(axis=-1)
+
+
+def overshoot(x: FloatArray) -> float:
+    """Largest excursion of an error component past zero, relative to where it started.
+
+    x has shape (K, 3); components that start at zero are measured against the largest
+    initial component, so a robot that starts on its path still reports what it did.
+    """
+    start = x[0]
+    scale = np.where(np.abs(start) > 1e-9, np.abs(start), max(np.max(np.abs(start)), 1e-9))
+    sign = np.where(np.abs(start) > 1e-9, np.sign(start), 0.0)
+    past_zero = np.where(sign[None, :] != 0, -sign[None, :] * x, np.abs(x))
+    return float(np.max(np.clip(past_zero, 0.0, None) / scale[None, :]))
+
+
+def settling_time(x: FloatArray, dt: float, band: float = 0.05) -> float:
+    """First time after which ‖X(k)‖∞ stays within `band` of ‖X(0)‖∞ (in seconds).
+
+    Returns the iteration's length when the error never settles.
+    """
+    norms = np.max(np.abs(x), axis=-1)
+    limit = band * max(float(norms[0]), 1e-9)
+    outside = np.flatnonzero(norms > limit)
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    return float((last + 1) * dt) if last + 1 < len(norms) else float(len(norms) * dt)

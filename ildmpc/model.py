@@ -1,0 +1,126 @@
+"""The error model of one robot (algorithm.md §2; the paper's eqs. (5)–(9)).
+
+Everything here is a pure function of the scenario's numbers: the continuous
+linearisation, its zero-order-hold discretisation, the uncertain plant, the disturbance
+and the path parameter. Controllers, the in-process simulator and the plant emulator all
+use these same functions, which is what lets a networked run reproduce a simulated one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import expm
+
+from ildmpc.scenario import RobotSpec, Scenario
+
+FloatArray = NDArray[np.float64]
+
+STATE_DIM = 3
+INPUT_DIM = 2
+
+
+def continuous_matrices(v_ref: float, w_ref: float) -> tuple[FloatArray, FloatArray]:
+    """A0_i, B0_i of eq. (5)–(6), linearised around (v_i^r, ω_i^r)."""
+    a0 = np.array([[0.0, w_ref, 0.0], [-w_ref, 0.0, v_ref], [0.0, 0.0, 0.0]])
+    b0 = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    return a0, b0
+
+
+def zero_order_hold(a0: FloatArray, b0: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Eq. (7): A = e^{A0 Δt}, B = ∫_0^Δt e^{A0 s} ds B0, from one block exponential."""
+    nx, nu = b0.shape
+    block = np.zeros((nx + nu, nx + nu))
+    block[:nx, :nx] = a0
+    block[:nx, nx:] = b0
+    phi = expm(block * dt)
+    return phi[:nx, :nx].copy(), phi[:nx, nx:].copy()
+
+
+def uncertain_matrices(
+    v_ref: float, w_ref: float, dt: float, lam: FloatArray | tuple[float, float]
+) -> tuple[FloatArray, FloatArray]:
+    """The plant of eq. (8), read as A0_true = (1+λ1) A0, B0_true = (1+λ2) B0, then ZOH."""
+    a0, b0 = continuous_matrices(v_ref, w_ref)
+    return zero_order_hold((1.0 + lam[0]) * a0, (1.0 + lam[1]) * b0, dt)
+
+
+def disturbance_shape(k: int | FloatArray) -> FloatArray:
+    """f(k) = (cos 0.1k, sin 0.1k, cos 0.2k), shape (..., 3)."""
+    k = np.asarray(k, dtype=float)
+    return np.stack([np.cos(0.1 * k), np.sin(0.1 * k), np.cos(0.2 * k)], axis=-1)
+
+
+def disturbance(table: FloatArray, k: int | FloatArray) -> FloatArray:
+    """d_i,m(k) = (a / (b k + 1) + c / 1000) f_m(k) for the (3, 3) table of (a, b, c) rows.
+
+    Vectorised over k: an array of K samples gives shape (K, 3).
+    """
+    k = np.asarray(k, dtype=float)
+    a, b, c = table[:, 0], table[:, 1], table[:, 2]
+    amplitude = a / (b * k[..., None] + 1.0) + c / 1000.0
+    return amplitude * disturbance_shape(k)
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """X(k+1) = A X(k) + B U(k) (+ disturbance); ρ(k+1) = ρ(k) + C U(k) + rate (eq. (9))."""
+
+    A: FloatArray
+    B: FloatArray
+    C: FloatArray
+    rho_rate: float
+
+    def step(self, x: FloatArray, rho: float, u: FloatArray) -> tuple[FloatArray, float]:
+        return self.A @ x + self.B @ u, rho + float(self.C @ u) + self.rho_rate
+
+
+def nominal_model(robot: RobotSpec, dt: float, lam: FloatArray | None = None) -> LinearModel:
+    """The controller's model: λ = 0, or a given estimate of λ."""
+    estimate = np.zeros(2) if lam is None else lam
+    a, b = uncertain_matrices(robot.v_ref, robot.w_ref, dt, estimate)
+    return LinearModel(A=a, B=b, C=robot.C, rho_rate=robot.rho_rate)
+
+
+def true_model(robot: RobotSpec, dt: float) -> LinearModel:
+    return nominal_model(robot, dt, robot.lam)
+
+
+def vertex_models(robot: RobotSpec, dt: float, bound: float) -> list[LinearModel]:
+    """The four vertices λ ∈ {−bound, bound}² of the uncertainty set (for RMPC)."""
+    return [
+        nominal_model(robot, dt, np.array([l1, l2]))
+        for l1 in (-bound, bound)
+        for l2 in (-bound, bound)
+    ]
+
+
+class Plant:
+    """The true fleet: every robot's uncertain dynamics and repetitive disturbance.
+
+    `reset()` puts every robot back at its initial state (the same before each iteration);
+    `step(k, inputs)` applies U(k) and returns the states and path parameters at k+1.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.models = [true_model(r, scenario.dt) for r in scenario.robots]
+        ks = np.arange(scenario.samples)
+        self.disturbances = [disturbance(r.disturbance, ks) for r in scenario.robots]
+        self.x = np.zeros((scenario.n, STATE_DIM))
+        self.rho = np.zeros(scenario.n)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = np.array([r.x0 for r in self.scenario.robots], dtype=float)
+        self.rho = np.array([r.rho0 for r in self.scenario.robots], dtype=float)
+
+    def step(self, k: int, inputs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Eq. (8) and (9) for every robot; inputs has shape (n, 2)."""
+        for i, model in enumerate(self.models):
+            x, rho = model.step(self.x[i], float(self.rho[i]), inputs[i])
+            self.x[i] = x + self.disturbances[i][k]
+            self.rho[i] = rho
+        return self.x.copy(), self.rho.copy()

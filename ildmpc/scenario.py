@@ -1,0 +1,461 @@
+"""Scenarios: every number of a formation-control run, loaded from TOML and validated.
+
+A scenario file is the single source of the settings of algorithm.md §6: the graph, the
+robots (initial state, path parameter, reference speeds, C, D, uncertainty weights,
+disturbance table, path), the formation (desired path-parameter differences), the timing
+(Δt, T, M), the input bound and the iteration settings. Dicts exist only at the file
+boundary; everything past `load_scenario` is a frozen dataclass.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+PATH_KINDS = ("lane-change", "circle", "line")
+FloatArray = NDArray[np.float64]
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario: names the file, the field and what is wrong."""
+
+    def __init__(self, source: str, field_name: str, problem: str) -> None:
+        self.source = source
+        self.field_name = field_name
+        self.problem = problem
+        super().__init__(f"{source}: {field_name}: {problem}")
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """The path Γ_i(ρ) a robot follows; only the plots use it, never the controller.
+
+    lane-change: x = −scale·ρ, y = −height / (1 + e^{−steepness (ρ − centre)}) + offset
+    circle:      x = radius cos ρ, y = radius sin ρ
+    line:        x = ρ cos heading, y = ρ sin heading + offset
+    """
+
+    kind: str
+    radius: float = 1.0
+    height: float = 2.0
+    steepness: float = 2.0
+    centre: float = 2.0
+    scale: float = 1.0
+    heading: float = 0.0
+    offset: float = 0.0
+
+    def point(self, rho: FloatArray | float) -> tuple[FloatArray, FloatArray]:
+        r = np.asarray(rho, dtype=float)
+        if self.kind == "lane-change":
+            x = -self.scale * r
+            y = -self.height / (1.0 + np.exp(-self.steepness * (r - self.centre))) + self.offset
+        elif self.kind == "circle":
+            x, y = self.radius * np.cos(r), self.radius * np.sin(r)
+        else:
+            x, y = r * math.cos(self.heading), r * math.sin(self.heading) + self.offset
+        return x, y
+
+    def tangent_angle(self, rho: FloatArray | float, step: float = 1e-5) -> FloatArray:
+        """Heading of the path's direction of travel (ρ may run backwards: see `direction`)."""
+        r = np.asarray(rho, dtype=float)
+        x1, y1 = self.point(r + step)
+        x0, y0 = self.point(r - step)
+        return np.arctan2(y1 - y0, x1 - x0)
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot's settings (algorithm.md §2): all vectors are plain numpy arrays."""
+
+    index: int  # 0-based inside the code; files and the wire say index + 1
+    x0: FloatArray  # initial total error [x, y, θ], reset before every iteration
+    rho0: float  # initial path parameter ρ_i(0)
+    v_ref: float  # reference linear speed v_i^r (m/s)
+    w_ref: float  # reference angular speed ω_i^r (rad/s)
+    C: FloatArray  # (2,) input weight of the path parameter, eq. (9)
+    D: FloatArray  # (2,) reference-speed weight of the path parameter, eq. (9)
+    lam: FloatArray  # (2,) true uncertainty weights (λ1, λ2), eq. (8)
+    disturbance: FloatArray  # (3, 3): rows x, y, θ; columns a, b, c
+    path: PathSpec
+
+    @property
+    def rho_rate(self) -> float:
+        """Nominal advance of ρ per sample, D_i [v_i^r, ω_i^r]ᵀ."""
+        return float(self.D @ np.array([self.v_ref, self.w_ref]))
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Weights and learning settings; defaults are the project's, tuned on nothing but
+    the principle of each term (see README, "Learning design")."""
+
+    state_weight: float = 1.0  # S = s·I of the traditional cost
+    input_weights: tuple[float, ...] = (0.5, 0.05)  # Q = q·I, one DMPC initial run each
+    coupling_weight: float = 1.0  # w_ij of the traditional cost
+    input_regularisation: float = 1e-4  # ILDMPC's ε‖U‖², only for a unique solution
+    terminal_penalty: float = 1e6  # quadratic penalty on the terminal-constraint slack
+    safe_set_size: int = 4  # stored iterations whose states span the terminal set
+    uncertainty_bound: float = 0.5  # |λ_s| ≤ bound, known to the controllers
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str  # the file it came from (for messages), or "<generated>"
+    robots: tuple[RobotSpec, ...]
+    adjacency: NDArray[np.int64]  # (n, n), a_ij = 1: robot i uses robot j's information
+    rho_ref: FloatArray  # (n, n), ρ_ij^r for every edge, 0 where a_ij = 0
+    dt: float
+    samples: int  # T: samples per iteration
+    horizon: int  # M: prediction horizon
+    u_max: float
+    iterations: int
+    tolerance: float
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    description: str = ""
+
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    def neighbours(self, i: int) -> tuple[int, ...]:
+        """N_i = {j : a_ij = 1}, 0-based."""
+        return tuple(int(j) for j in np.flatnonzero(self.adjacency[i]))
+
+    def out_neighbours(self, j: int) -> tuple[int, ...]:
+        """The robots that use robot j's information: {i : a_ij = 1}."""
+        return tuple(int(i) for i in np.flatnonzero(self.adjacency[:, j]))
+
+    def nominal(self) -> Scenario:
+        """The same scenario with uncertainty and disturbance switched off."""
+        robots = tuple(
+            replace(r, lam=np.zeros(2), disturbance=np.zeros((3, 3))) for r in self.robots
+        )
+        return replace(self, robots=robots, name=f"{self.name} (nominal)")
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def builtin_scenarios() -> list[str]:
+    root = resources.files("ildmpc.scenarios")
+    return sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_scenario_path(name_or_file: str) -> Path:
+    """A file path as given, else a built-in scenario by name."""
+    candidate = Path(name_or_file)
+    if candidate.suffix == ".toml" or candidate.exists():
+        return candidate
+    builtin = resources.files("ildmpc.scenarios").joinpath(f"{name_or_file}.toml")
+    if builtin.is_file():
+        return Path(str(builtin))
+    known = ", ".join(builtin_scenarios())
+    raise ScenarioError(name_or_file, "scenario", f"no such file or built-in scenario ({known})")
+
+
+def load_scenario(name_or_file: str) -> Scenario:
+    path = resolve_scenario_path(name_or_file)
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(source, "file", exc.strerror or str(exc)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "toml", str(exc)) from None
+    return scenario_from_dict(data, source=source)
+
+
+class _Reader:
+    """Typed access to one TOML table, raising ScenarioError with the dotted field name."""
+
+    def __init__(self, source: str, data: Mapping[str, Any], prefix: str = "") -> None:
+        self.source, self.data, self.prefix = source, data, prefix
+
+    def name(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def fail(self, key: str, problem: str) -> ScenarioError:
+        return ScenarioError(self.source, self.name(key), problem)
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        if key not in self.data:
+            if default is ...:
+                raise self.fail(key, "missing")
+            return default
+        return self.data[key]
+
+    def number(
+        self,
+        key: str,
+        default: Any = ...,
+        *,
+        minimum: float | None = None,
+        maximum: float | None = None,
+        positive: bool = False,
+    ) -> float:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(key, f"must be finite, got {value}")
+        if positive and value <= 0:
+            raise self.fail(key, f"must be > 0, got {value:g}")
+        if minimum is not None and value < minimum:
+            raise self.fail(key, f"must be ≥ {minimum:g}, got {value:g}")
+        if maximum is not None and value > maximum:
+            raise self.fail(key, f"must be ≤ {maximum:g}, got {value:g}")
+        return value
+
+    def integer(self, key: str, default: Any = ..., *, minimum: int = 0) -> int:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, f"must be a whole number, got {value!r}")
+        if value < minimum:
+            raise self.fail(key, f"must be ≥ {minimum}, got {value}")
+        return value
+
+    def vector(self, key: str, length: int, default: Any = ...) -> FloatArray:
+        value = self.raw(key, default)
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if not isinstance(value, list) or len(value) != length:
+            raise self.fail(key, f"must be a list of {length} numbers, got {value!r}")
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise self.fail(key, f"must hold finite numbers, got {v!r}")
+        return np.array(value, dtype=float)
+
+    def table(self, key: str, default: Any = ...) -> _Reader:
+        value = self.raw(key, default)
+        if not isinstance(value, Mapping):
+            raise self.fail(key, "must be a table")
+        return _Reader(self.source, value, f"{self.name(key)}.")
+
+    def unknown(self, allowed: Sequence[str]) -> None:
+        for key in self.data:
+            if key not in allowed:
+                raise self.fail(key, f"unknown field (expected one of {', '.join(allowed)})")
+
+
+_TOP = [
+    "name",
+    "description",
+    "dt",
+    "samples",
+    "horizon",
+    "u_max",
+    "iterations",
+    "tolerance",
+    "adjacency",
+    "formation",
+    "path",
+    "robot_defaults",
+    "robots",
+    "controller",
+]
+_ROBOT = ["x0", "rho0", "v_ref", "w_ref", "C", "D", "lam", "disturbance", "path"]
+_PATH = ["kind", "radius", "height", "steepness", "centre", "scale", "heading", "offset"]
+_CONTROLLER = [
+    "state_weight",
+    "input_weights",
+    "coupling_weight",
+    "input_regularisation",
+    "terminal_penalty",
+    "safe_set_size",
+    "uncertainty_bound",
+]
+
+
+def _path(reader: _Reader, defaults: Mapping[str, Any]) -> PathSpec:
+    reader.unknown(_PATH)
+    merged = _Reader(reader.source, {**defaults, **reader.data}, reader.prefix)
+    kind = merged.raw("kind")
+    if kind not in PATH_KINDS:
+        raise merged.fail("kind", f"must be one of {', '.join(PATH_KINDS)}, got {kind!r}")
+    numbers = {k: merged.number(k) for k in _PATH[1:] if merged.has(k)}
+    if kind == "circle" and numbers.get("radius", 1.0) <= 0:
+        raise merged.fail("radius", "must be > 0")
+    return PathSpec(kind=kind, **numbers)
+
+
+def _controller(reader: _Reader) -> ControllerSettings:
+    reader.unknown(_CONTROLLER)
+    d = ControllerSettings()
+    weights = reader.raw("input_weights", list(d.input_weights))
+    if not isinstance(weights, list) or not weights:
+        raise reader.fail("input_weights", "must be a non-empty list of numbers")
+    for w in weights:
+        if isinstance(w, bool) or not isinstance(w, int | float) or not (w > 0):
+            raise reader.fail("input_weights", f"must hold numbers > 0, got {w!r}")
+    if len(set(weights)) != len(weights):
+        raise reader.fail("input_weights", "must differ from each other (one initial run each)")
+    return ControllerSettings(
+        state_weight=reader.number("state_weight", d.state_weight, positive=True),
+        input_weights=tuple(float(w) for w in weights),
+        coupling_weight=reader.number("coupling_weight", d.coupling_weight, minimum=0.0),
+        input_regularisation=reader.number(
+            "input_regularisation", d.input_regularisation, positive=True
+        ),
+        terminal_penalty=reader.number("terminal_penalty", d.terminal_penalty, positive=True),
+        safe_set_size=reader.integer("safe_set_size", d.safe_set_size, minimum=1),
+        uncertainty_bound=reader.number(
+            "uncertainty_bound", d.uncertainty_bound, minimum=0.0, maximum=0.99
+        ),
+    )
+
+
+def _adjacency(reader: _Reader) -> NDArray[np.int64]:
+    rows = reader.raw("adjacency")
+    if not isinstance(rows, list) or not rows or not all(isinstance(r, list) for r in rows):
+        raise reader.fail("adjacency", "must be a square list of lists of 0/1")
+    n = len(rows)
+    if n < 2:
+        raise reader.fail("adjacency", "needs at least two robots")
+    for i, row in enumerate(rows):
+        if len(row) != n:
+            raise reader.fail(f"adjacency[{i + 1}]", f"must have {n} entries, got {len(row)}")
+        for j, a in enumerate(row):
+            if isinstance(a, bool) or a not in (0, 1):
+                raise reader.fail(f"adjacency[{i + 1}][{j + 1}]", f"must be 0 or 1, got {a!r}")
+        if row[i] != 0:
+            raise reader.fail(f"adjacency[{i + 1}][{i + 1}]", "a robot is not its own neighbour")
+    adj = np.array(rows, dtype=np.int64)
+    for i in range(n):
+        if not adj[i].any():
+            raise reader.fail(f"adjacency[{i + 1}]", f"robot {i + 1} has no neighbour")
+    return adj
+
+
+def _formation(reader: _Reader, adjacency: NDArray[np.int64], rho0: FloatArray) -> FloatArray:
+    n = len(rho0)
+    table = reader.table("formation", {"derive": "initial"})
+    table.unknown(["rho_ref", "derive"])
+    rho_ref = np.zeros((n, n))
+    given = np.zeros((n, n), dtype=bool)
+    if table.has("rho_ref"):
+        edges = table.table("rho_ref")
+        for key in edges.data:
+            parts = key.split("-")
+            if len(parts) != 2 or not all(p.isdigit() for p in parts):
+                raise edges.fail(key, 'edge names are "i-j" with robot numbers from 1')
+            i, j = int(parts[0]) - 1, int(parts[1]) - 1
+            if not (0 <= i < n and 0 <= j < n) or i == j:
+                raise edges.fail(key, f"robots must be distinct numbers in 1..{n}")
+            if not (adjacency[i, j] or adjacency[j, i]):
+                raise edges.fail(key, f"robots {i + 1} and {j + 1} are not connected")
+            value = edges.number(key)
+            for a, b, v in ((i, j, value), (j, i, -value)):
+                if given[a, b] and not math.isclose(rho_ref[a, b], v, abs_tol=1e-12):
+                    raise edges.fail(key, "contradicts another edge (ρ_ji^r = −ρ_ij^r)")
+                rho_ref[a, b], given[a, b] = v, True
+    derive = table.raw("derive", "initial" if not table.has("rho_ref") else "none")
+    if derive not in ("initial", "none"):
+        raise table.fail("derive", f'must be "initial" or "none", got {derive!r}')
+    for i, j in zip(*np.nonzero(adjacency), strict=True):
+        if not given[i, j]:
+            if derive == "none":
+                raise table.fail("rho_ref", f'edge "{i + 1}-{j + 1}" has no desired difference')
+            rho_ref[i, j] = rho0[i] - rho0[j]
+    return rho_ref * adjacency
+
+
+def scenario_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Scenario:
+    """Validate a scenario given as plain data (the parsed TOML)."""
+    top = _Reader(source, data)
+    top.unknown(_TOP)
+    name = top.raw("name", Path(source).stem)
+    if not isinstance(name, str) or not name:
+        raise top.fail("name", "must be a non-empty string")
+    description = top.raw("description", "")
+    if not isinstance(description, str):
+        raise top.fail("description", "must be a string")
+    dt = top.number("dt", positive=True)
+    samples = top.integer("samples", minimum=2)
+    horizon = top.integer("horizon", minimum=1)
+    if horizon > samples:
+        raise top.fail("horizon", f"must be ≤ samples ({samples}), got {horizon}")
+    u_max = top.number("u_max", positive=True)
+    iterations = top.integer("iterations", 10, minimum=1)
+    tolerance = top.number("tolerance", 1e-6, minimum=0.0)
+    adjacency = _adjacency(top)
+    n = adjacency.shape[0]
+
+    path_defaults = dict(top.table("path", {"kind": "line"}).data)
+    defaults = top.table("robot_defaults", {})
+    defaults.unknown(_ROBOT)
+    robot_rows = top.raw("robots")
+    if not isinstance(robot_rows, list) or not all(isinstance(r, Mapping) for r in robot_rows):
+        raise top.fail("robots", "must be an array of tables ([[robots]])")
+    if len(robot_rows) != n:
+        raise top.fail("robots", f"adjacency has {n} robots but {len(robot_rows)} are listed")
+
+    robots = []
+    for i, row in enumerate(robot_rows):
+        r = _Reader(source, {**defaults.data, **row}, f"robots[{i + 1}].")
+        _Reader(source, row, r.prefix).unknown(_ROBOT)
+        lam = r.vector("lam", 2, [0.0, 0.0])
+        if np.any(np.abs(lam) > 0.99):
+            raise r.fail("lam", "uncertainty weights must lie in (−1, 1) (the plant's sign flips)")
+        dist = r.raw("disturbance", [[0.0, 1.0, 0.0]] * 3)
+        if not isinstance(dist, list) or len(dist) != 3:
+            raise r.fail("disturbance", "must be three rows [a, b, c] for x, y and θ")
+        table = np.array([r.vector(f"disturbance[{m + 1}]", 3, dist[m]) for m in range(3)])
+        if np.any(table[:, 1] < 0):
+            raise r.fail("disturbance", "b must be ≥ 0 (a / (b·k + 1) must not blow up)")
+        path_row = r.raw("path", {})
+        if not isinstance(path_row, Mapping):
+            raise r.fail("path", "must be a table")
+        robots.append(
+            RobotSpec(
+                index=i,
+                x0=r.vector("x0", 3),
+                rho0=r.number("rho0"),
+                v_ref=r.number("v_ref"),
+                w_ref=r.number("w_ref"),
+                C=r.vector("C", 2),
+                D=r.vector("D", 2),
+                lam=lam,
+                disturbance=table,
+                path=_path(_Reader(source, path_row, f"{r.prefix}path."), path_defaults),
+            )
+        )
+    rho0 = np.array([rb.rho0 for rb in robots])
+    rho_ref = _formation(top, adjacency, rho0)
+    controller = _controller(top.table("controller", {}))
+    if controller.uncertainty_bound < np.max(np.abs([rb.lam for rb in robots])):
+        raise top.fail(
+            "controller.uncertainty_bound", "is smaller than a robot's true |λ| (RMPC's set)"
+        )
+    return Scenario(
+        name=name,
+        source=source,
+        robots=tuple(robots),
+        adjacency=adjacency,
+        rho_ref=rho_ref,
+        dt=dt,
+        samples=samples,
+        horizon=horizon,
+        u_max=u_max,
+        iterations=iterations,
+        tolerance=tolerance,
+        controller=controller,
+        description=description,
+    )

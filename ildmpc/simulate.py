@@ -1,0 +1,99 @@
+"""The whole run in one process: the same controllers, plant and information pattern as
+the networked fleet, without a network.
+
+At sample k every robot sees its own state and exactly its neighbours' sample-(k−1) plans;
+the plant then applies every input at once. A lockstep networked run with no impairment
+does the same, so the two must agree to the last bit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ildmpc.controllers import RobotController, make_controller
+from ildmpc.iteration import IterationSpec, Schedule
+from ildmpc.learning import RobotLearner
+from ildmpc.memory import Iteration, RobotTrajectory
+from ildmpc.model import Plant
+from ildmpc.plans import NeighbourPlan, predict
+from ildmpc.scenario import Scenario
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    controller: str
+    iterations: list[Iteration] = field(default_factory=list)
+    converged: bool = False
+    wall_s: float = 0.0
+
+
+def initial_plans(scenario: Scenario) -> list[NeighbourPlan]:
+    return [NeighbourPlan.initial(r.rho0, r.rho_rate) for r in scenario.robots]
+
+
+def run_iteration(
+    scenario: Scenario, plant: Plant, controllers: list[RobotController], spec: IterationSpec
+) -> Iteration:
+    """One iteration of the fleet from the common initial state."""
+    n, samples = scenario.n, scenario.samples
+    plant.reset()
+    for c in controllers:
+        c.reset()
+    trajectories = [RobotTrajectory.empty(samples) for _ in range(n)]
+    x, rho = plant.x.copy(), plant.rho.copy()
+    plans = initial_plans(scenario)
+    neighbours = [scenario.neighbours(i) for i in range(n)]
+    inputs = np.zeros((n, 2))
+    for k in range(samples):
+        new_plans = []
+        for i, controller in enumerate(controllers):
+            n_h = controller.horizon(k)
+            predictions = {j: predict(plans[j], k, n_h) for j in neighbours[i]}
+            result = controller.solve(k, x[i], float(rho[i]), predictions)
+            tr = trajectories[i]
+            tr.x[k], tr.rho[k], tr.u[k] = x[i], rho[i], result.u
+            tr.solve_ms[k] = result.solve_ms
+            tr.terminal_residual[k] = result.terminal_residual
+            tr.failed_solves += not result.success
+            inputs[i] = result.u
+            new_plans.append(NeighbourPlan(k, result.rho_plan, scenario.robots[i].rho_rate))
+        plans = new_plans
+        x, rho = plant.step(k, inputs)
+    for i, tr in enumerate(trajectories):
+        tr.x[samples], tr.rho[samples] = x[i], rho[i]
+    return Iteration(
+        spec.q, spec.kind, spec.controller, trajectories, params=dict(spec.params)
+    ).evaluate(scenario)
+
+
+def simulate(
+    scenario: Scenario,
+    controller: str = "ildmpc",
+    iterations: int | None = None,
+    *,
+    on_iteration: Callable[[Iteration], None] | None = None,
+) -> RunResult:
+    """Every iteration of a run, in one process."""
+    start = time.perf_counter()
+    schedule = Schedule(
+        scenario, controller, scenario.iterations if iterations is None else iterations
+    )
+    plant = Plant(scenario)
+    learners = [RobotLearner(scenario, i) for i in range(scenario.n)]
+    result = RunResult(scenario, controller)
+    while (spec := schedule.next(result.iterations)) is not None:
+        controllers = [make_controller(scenario, i, spec, learners[i]) for i in range(scenario.n)]
+        it = run_iteration(scenario, plant, controllers, spec)
+        for i, learner in enumerate(learners):
+            learner.remember(it.robot_memory(i))
+        result.iterations.append(it)
+        if on_iteration is not None:
+            on_iteration(it)
+    result.converged = schedule.converged(result.iterations)
+    result.wall_s = time.perf_counter() - start
+    return result
