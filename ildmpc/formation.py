@@ -1,0 +1,62 @@
+"""Formations of any size, generated from a scenario's kind of robot (`--robots N`).
+
+Robot i of the new formation copies robot (i mod n) of the scenario — its initial error,
+speeds, C, D, λ and disturbance — and is then placed: on a path parameterised by arc
+(lane change, line) the robots are spaced along the path as the scenario spaces them; on
+circles each robot gets the next concentric radius, with v_r = r ω_r. The graph is a ring
+(each robot uses both ring neighbours) plus chords i → i+2 for every third robot, and the
+desired differences are the initial ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ildmpc.scenario import Scenario, ScenarioError
+
+
+def ring_with_chords(n: int) -> np.ndarray:
+    adj = np.zeros((n, n), dtype=np.int64)
+    for i in range(n):
+        adj[i, (i + 1) % n] = adj[(i + 1) % n, i] = 1
+    if n > 4:
+        for i in range(0, n, 3):
+            adj[i, (i + 2) % n] = 1
+    np.fill_diagonal(adj, 0)
+    return adj
+
+
+def scale_formation(scenario: Scenario, n: int) -> Scenario:
+    """The scenario's formation rebuilt with n robots (n ≥ 2)."""
+    if n < 2:
+        raise ScenarioError(scenario.source, "robots", f"a formation needs ≥ 2 robots, got {n}")
+    if n == scenario.n:
+        return scenario
+    base = scenario.robots
+    rho0 = np.array([r.rho0 for r in base])
+    spacing = float(np.median(np.abs(np.diff(np.sort(rho0))))) if np.ptp(rho0) > 0 else 0.0
+    robots = []
+    for i in range(n):
+        src = base[i % len(base)]
+        robot = replace(src, index=i)
+        if src.path.kind == "circle":
+            radii = [r.path.radius for r in base]
+            step = (radii[1] - radii[0]) if len(radii) > 1 and radii[1] != radii[0] else 0.25
+            radius = radii[0] + i * step
+            robot = replace(robot, path=replace(src.path, radius=radius), v_ref=radius * src.w_ref)
+        else:
+            robot = replace(robot, rho0=float(rho0.min() + i * spacing))
+        robots.append(robot)
+    adjacency = ring_with_chords(n)
+    start = np.array([r.rho0 for r in robots])
+    rho_ref = (start[:, None] - start[None, :]) * adjacency
+    return replace(
+        scenario,
+        name=f"{scenario.name}-{n}",
+        source=f"{scenario.source} (scaled to {n} robots)",
+        robots=tuple(robots),
+        adjacency=adjacency,
+        rho_ref=rho_ref,
+    )

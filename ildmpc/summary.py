@@ -1,0 +1,52 @@
+"""`summary.json`, the one file every run writes (system.md, "Commands")."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ildmpc.memory import Iteration
+
+SCHEMA = 1
+
+
+def iteration_summary(it: Iteration) -> dict[str, Any]:
+    solve = np.concatenate([r.solve_ms for r in it.robots])
+    return {
+        "q": it.q,
+        "kind": it.kind,
+        "controller": it.controller,
+        "phi": it.phi,
+        "phi_per_robot": [float(p) for p in it.phi_per_robot],
+        "solve_ms_p50": float(np.percentile(solve, 50)),
+        "solve_ms_p99": float(np.percentile(solve, 99)),
+        "terminal_residual_max": float(max(np.max(r.terminal_residual) for r in it.robots)),
+        "failed_solves": int(sum(r.failed_solves for r in it.robots)),
+        "messages_lost": int(sum(r.messages_lost for r in it.robots)),
+    }
+
+
+def run_summary(
+    *,
+    scenario: str,
+    controller: str,
+    robots: int,
+    mode: str,
+    iterations: Sequence[Iteration],
+    converged: bool,
+    wall_s: float,
+    **extra: Any,
+) -> dict[str, Any]:
+    return {
+        "schema": SCHEMA,
+        "scenario": scenario,
+        "controller": controller,
+        "robots": robots,
+        "mode": mode,
+        "iterations": [iteration_summary(it) for it in iterations],
+        "converged": bool(converged),
+        "wall_s": float(wall_s),
+        **extra,
+    }

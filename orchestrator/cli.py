@@ -1,0 +1,80 @@
+"""`python -m orchestrator COMMAND …`: the command line of the whole system.
+
+Each command lives in its own module with `add_parser(subparsers)` and `run(args) -> int`;
+this file only wires them together, configures logging once, and turns bad input into one
+line on stderr with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from rich.logging import RichHandler
+
+from ildmpc.scenario import ScenarioError
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+log = logging.getLogger("orchestrator")
+
+
+class BadInput(ValueError):
+    """Input the user must fix: printed as one line, exit status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a bad flag in one line (no usage dump) and exits with 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _commands() -> list:
+    from orchestrator import compare, simulate
+
+    modules = [simulate, compare]
+    for optional in ("launch", "experiment", "report", "watch", "resume"):
+        try:
+            modules.append(__import__(f"orchestrator.{optional}", fromlist=["run"]))
+        except ModuleNotFoundError as exc:
+            if exc.name != f"orchestrator.{optional}":
+                raise
+    return modules
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog="python -m orchestrator",
+        description="Iterative learning distributed MPC for robot formations.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    for module in _commands():
+        module.add_parser(sub)
+    return parser
+
+
+def configure_logging(verbosity: int) -> None:
+    level = logging.WARNING - 10 * min(verbosity, 2)
+    logging.basicConfig(
+        level=level,
+        format="%(message)s",
+        handlers=[RichHandler(show_path=False, console=None, rich_tracebacks=False)],
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    configure_logging(args.verbose)
+    try:
+        return int(args.run(args))
+    except (ScenarioError, BadInput) as exc:
+        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
+        return 130
