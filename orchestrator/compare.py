@@ -1,0 +1,99 @@
+"""`compare`: ILDMPC against DMPC and RMPC on one scenario, as a table and compare.json.
+
+ILDMPC's initial iterations are DMPC runs (one per input weight of the scenario); the DMPC
+column is the best of them, the strongest baseline we have, not the first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from ildmpc.memory import INITIAL, Iteration
+from ildmpc.metrics import overshoot, settling_time
+from ildmpc.scenario import Scenario
+from ildmpc.simulate import simulate
+from orchestrator.options import add_scenario_options, default_out, scenario_from_args
+from orchestrator.simulate import summarise, write_summary
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("compare", help="ILDMPC vs DMPC vs RMPC on one scenario")
+    add_scenario_options(p, controller=False)
+    p.set_defaults(run=run)
+
+
+def describe(scenario: Scenario, it: Iteration) -> dict[str, Any]:
+    solve = np.concatenate([r.solve_ms for r in it.robots])
+    return {
+        "phi_final": it.phi,
+        "q": it.q,
+        "params": it.params,
+        "phi_per_robot": [float(p) for p in it.phi_per_robot],
+        "overshoot": [overshoot(r.x) for r in it.robots],
+        "settling_time_s": [settling_time(r.x, scenario.dt) for r in it.robots],
+        "solve_ms_p50": float(np.percentile(solve, 50)),
+        "solve_ms_p99": float(np.percentile(solve, 99)),
+        "terminal_residual_max": float(max(r.terminal_residual.max() for r in it.robots)),
+    }
+
+
+def compare(scenario: Scenario, iterations: int | None) -> tuple[dict[str, Any], list]:
+    learning = simulate(scenario, "ildmpc", iterations)
+    robust = simulate(scenario, "rmpc")
+    initial = [it for it in learning.iterations if it.kind == INITIAL]
+    best_dmpc = min(initial, key=lambda it: it.phi)
+    result = {
+        "scenario": scenario.name,
+        "ildmpc": describe(scenario, learning.iterations[-1]),
+        "dmpc": describe(scenario, best_dmpc),
+        "rmpc": describe(scenario, robust.iterations[-1]),
+    }
+    # Solve times of one run side by side: ILDMPC's learning iterations vs RMPC's run.
+    ild = np.concatenate(
+        [r.solve_ms for it in learning.iterations if it.kind != INITIAL for r in it.robots]
+    )
+    result["speedup_rmpc_over_ildmpc_p50"] = result["rmpc"]["solve_ms_p50"] / float(
+        np.percentile(ild, 50)
+    )
+    return result, [learning, robust]
+
+
+def table(result: dict[str, Any], n: int) -> Table:
+    t = Table(title=f"{result['scenario']}: ILDMPC vs DMPC vs RMPC")
+    t.add_column("")
+    for name in ("ildmpc", "dmpc", "rmpc"):
+        t.add_column(name.upper(), justify="right")
+    rows = [
+        ("final Φ", lambda d: f"{d['phi_final']:.4f}"),
+        ("solve p50 ms", lambda d: f"{d['solve_ms_p50']:.3f}"),
+        ("solve p99 ms", lambda d: f"{d['solve_ms_p99']:.3f}"),
+    ]
+    for i in range(n):
+        rows.append((f"robot {i + 1} overshoot", lambda d, i=i: f"{100 * d['overshoot'][i]:.1f} %"))
+        rows.append((f"robot {i + 1} settling s", lambda d, i=i: f"{d['settling_time_s'][i]:.1f}"))
+    for label, fmt in rows:
+        t.add_row(label, *(fmt(result[name]) for name in ("ildmpc", "dmpc", "rmpc")))
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = scenario_from_args(args)
+    result, runs = compare(scenario, args.iterations)
+    out = args.out or default_out("compare", scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_summary(out, summarise(runs[0], "simulate"))
+    console = Console()
+    console.print(table(result, scenario.n))
+    console.print(
+        f"RMPC's median solve time is {result['speedup_rmpc_over_ildmpc_p50']:.1f}× "
+        "ILDMPC's (learning iterations)"
+    )
+    console.print(f"written: {out / 'compare.json'}")
+    return 0
