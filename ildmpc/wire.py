@@ -1,0 +1,528 @@
+"""The fleet's wire format: msgpack messages, bytes in and bytes out (docs/protocol.md).
+
+Pure: no Zenoh here. A process turns what it is about to publish into bytes with an
+`encode_*` function and what it received back into a typed message with the matching
+`decode_*`, which validates everything it can see in one message — that it decodes, its
+schema version, its type and sender against the key it came on, the shape, type and
+finiteness of every field, and the ranges of q and k — and raises `Rejected` otherwise.
+Whether a message is older than what the receiver already has ("stale") depends on the
+receiver's state, so the receiver checks that with `newer`; `Rejections` counts and logs
+every rejection once per key and reason.
+
+Robots are 0-based in code and 1-based on the wire and in keys ("agent/3" is robot 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+from ildmpc.iteration import CONTROLLERS, IterationSpec
+from ildmpc.memory import INITIAL, LEARNING, StoredIteration
+from ildmpc.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+SCHEMA = 1
+MAX_PAYLOAD = 1 << 20  # bytes; a memory reply for T = 10 000 samples is ~0.7 MB
+MAX_STATUS = 200  # characters of a solver status
+PLANT = "plant"
+ORCHESTRATOR = "orchestrator"
+
+# Message types.
+STATE, CMD, PLAN, CONTROL, MEMORY = "state", "cmd", "plan", "control", "memory"
+# Control commands.
+START, STOP, ABORT = "start", "stop", "abort"
+# Rejection reasons.
+MALFORMED = "malformed"  # not msgpack, not a map, a missing field or a field of the wrong type
+VERSION = "version"  # a schema version this receiver does not speak
+MISADDRESSED = "misaddressed"  # type or sender not the key's, or a key naming no such robot
+SHAPE = "shape"  # an array of the wrong length
+NON_FINITE = "non-finite"  # NaN or ±inf where a number is expected
+RANGE = "range"  # q, k, an input or a count outside what the run allows
+STALE = "stale"  # not newer than what the receiver already has
+REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE)
+
+_RUN_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")
+
+log = logging.getLogger(__name__)
+
+
+class Rejected(ValueError):
+    """A message this receiver will not use; `reason` is one of REASONS."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}")
+
+
+def agent_name(robot: int) -> str:
+    """The sender id of robot `robot`'s agent (0-based robot, 1-based name)."""
+    return f"agent/{robot + 1}"
+
+
+# --------------------------------------------------------------------------- keys
+
+
+class Keys:
+    """Every key of one run, under `ildmpc/<run-id>/` (robots 0-based in, 1-based out)."""
+
+    def __init__(self, run_id: str) -> None:
+        if not _RUN_ID.fullmatch(run_id):
+            raise ValueError(f"run id must be 1–64 of A–Z a–z 0–9 _ -, got {run_id!r}")
+        self.run_id = run_id
+        self.prefix = f"ildmpc/{run_id}"
+        self._depth = self.prefix.count("/") + 1
+
+    def state(self, i: int) -> str:
+        return f"{self.prefix}/robot/{i + 1}/state"
+
+    def cmd(self, i: int) -> str:
+        return f"{self.prefix}/robot/{i + 1}/cmd"
+
+    def plan(self, i: int) -> str:
+        return f"{self.prefix}/robot/{i + 1}/plan"
+
+    def radio(self, to: int, sender: int) -> str:
+        """The relayed copy of robot `sender`'s plan for robot `to`."""
+        return f"{self.prefix}/radio/{to + 1}/from/{sender + 1}"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    def memory(self, i: int, q: int) -> str:
+        return f"{self.prefix}/memory/{i + 1}/{q}"
+
+    def alive(self, role: str, i: int = 0) -> str:
+        """Liveliness token of a process: agents by 1-based robot, singletons as 0."""
+        return f"{self.prefix}/alive/{role}/{i + 1 if role == 'agent' else 0}"
+
+    def robots(self, kind: str) -> str:
+        """The wildcard over every robot's `kind` key (for the plant and orchestrator)."""
+        return f"{self.prefix}/robot/*/{kind}"
+
+    def robot_of(self, key: str, n: int) -> int:
+        """The 0-based robot of `.../robot/<i>/<kind>` or `.../memory/<i>/<q>`; raises
+        Rejected(misaddressed) for a key naming no robot of this run."""
+        parts = key.split("/")
+        try:
+            i = int(parts[self._depth + 1])
+        except (IndexError, ValueError):
+            raise Rejected(MISADDRESSED, f"key {key!r} names no robot") from None
+        if not 1 <= i <= n:
+            raise Rejected(MISADDRESSED, f"key {key!r}: no robot {i} in a fleet of {n}")
+        return i - 1
+
+    def memory_of(self, key: str, n: int) -> tuple[int, int]:
+        """(0-based robot, q) of a memory key."""
+        i = self.robot_of(key, n)
+        try:
+            q = int(key.split("/")[self._depth + 2])
+        except (IndexError, ValueError):
+            raise Rejected(MISADDRESSED, f"key {key!r} names no iteration") from None
+        if q < 0:
+            raise Rejected(RANGE, f"key {key!r}: iteration {q} < 0")
+        return i, q
+
+
+# --------------------------------------------------------------------------- limits
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """What the run allows, for the checks that depend on it."""
+
+    robots: int
+    samples: int  # T
+    horizon: int  # M
+    u_max: float
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> Limits:
+        return cls(scenario.n, scenario.samples, scenario.horizon, scenario.u_max)
+
+    def plan_length(self, k: int) -> int:
+        """ρ(k|k) … ρ(k+N|k): N + 1 values with N = min(M, T − k)."""
+        return min(self.horizon, self.samples - k) + 1
+
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, slots=True)
+class StateMsg:
+    """Robot i's true state at sample k, from the plant."""
+
+    robot: int
+    q: int
+    k: int
+    x: list[float]  # X_i(k) = [x (m), y (m), θ (rad)]
+    rho: float  # ρ_i(k)
+    u: list[float]  # the input applied from k−1 to k ([0, 0] at k = 0)
+    held: bool  # that input was a held command (none arrived in time)
+    rejected: int  # messages on robot i's keys the plant rejected since its last state of i
+
+
+@dataclass(frozen=True, slots=True)
+class CmdMsg:
+    """Robot i's decision at sample k, from its agent."""
+
+    robot: int
+    q: int
+    k: int
+    u: list[float]  # U_i(k) = [u1 (m/s), u2 (rad/s)], |U| ≤ u_max
+    solve_ms: float
+    residual: float  # terminal residual of the solve
+    status: str  # "solved", or the solver's word for what went wrong
+    stale: int  # neighbour plans that were late for this sample (each shifted instead)
+    rejected: int  # messages the agent rejected since its previous cmd
+
+
+@dataclass(frozen=True, slots=True)
+class PlanMsg:
+    """Robot i's plan at sample k: ρ_i(k|k) … ρ_i(k+N|k) and its state now."""
+
+    robot: int
+    q: int
+    k: int
+    rho: list[float]
+    x: list[float]
+
+
+@dataclass(frozen=True, slots=True)
+class ControlMsg:
+    q: int
+    command: str  # START, STOP or ABORT
+    kind: str = ""  # START: INITIAL or LEARNING
+    controller: str = ""  # START: the controller of the iteration
+    params: dict[str, float] | None = None  # START: the iteration's parameters
+    reason: str = ""  # STOP / ABORT: why, for the log
+
+    def spec(self) -> IterationSpec:
+        return IterationSpec(self.q, self.kind, self.controller, dict(self.params or {}))
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def _pack(body: dict[str, Any]) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _envelope(kind: str, sender: str, q: int, k: int) -> dict[str, Any]:
+    return {"v": SCHEMA, "type": kind, "sender": sender, "q": int(q), "k": int(k)}
+
+
+def encode_state(
+    robot: int,
+    q: int,
+    k: int,
+    x: FloatArray,
+    rho: float,
+    u: FloatArray,
+    *,
+    held: bool = False,
+    rejected: int = 0,
+) -> bytes:
+    body = _envelope(STATE, PLANT, q, k)
+    body.update(
+        x=[float(v) for v in x],
+        rho=float(rho),
+        u=[float(v) for v in u],
+        held=bool(held),
+        rejected=int(rejected),
+    )
+    return _pack(body)
+
+
+def encode_cmd(
+    robot: int,
+    q: int,
+    k: int,
+    u: FloatArray,
+    *,
+    solve_ms: float,
+    residual: float,
+    status: str,
+    stale: int = 0,
+    rejected: int = 0,
+) -> bytes:
+    body = _envelope(CMD, agent_name(robot), q, k)
+    body.update(
+        u=[float(v) for v in u],
+        solve_ms=float(solve_ms),
+        residual=float(residual),
+        status=str(status)[:MAX_STATUS],
+        stale=int(stale),
+        rejected=int(rejected),
+    )
+    return _pack(body)
+
+
+def encode_plan(robot: int, q: int, k: int, rho: FloatArray, x: FloatArray) -> bytes:
+    body = _envelope(PLAN, agent_name(robot), q, k)
+    body.update(rho=np.asarray(rho, dtype=float).tolist(), x=[float(v) for v in x])
+    return _pack(body)
+
+
+def encode_control(
+    q: int, command: str, *, spec: IterationSpec | None = None, reason: str = ""
+) -> bytes:
+    body = _envelope(CONTROL, ORCHESTRATOR, q, 0)
+    body["command"] = command
+    if command == START:
+        if spec is None:
+            raise ValueError("a start message needs the iteration's spec")
+        body.update(
+            kind=spec.kind,
+            controller=spec.controller,
+            params={str(n): float(v) for n, v in spec.params.items()},
+        )
+    else:
+        body["reason"] = reason
+    return _pack(body)
+
+
+def encode_memory(stored: StoredIteration) -> bytes:
+    """Robot i's iteration q as the memory queryable answers it (k = T)."""
+    body = _envelope(MEMORY, ORCHESTRATOR, stored.q, len(stored.u))
+    body.update(
+        x=np.asarray(stored.x, dtype=float).tolist(),
+        rho=np.asarray(stored.rho, dtype=float).tolist(),
+        u=np.asarray(stored.u, dtype=float).tolist(),
+        cost_to_go=np.asarray(stored.cost_to_go, dtype=float).tolist(),
+        phi=float(stored.phi),
+    )
+    return _pack(body)
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _unpack(payload: bytes, kind: str, sender: str) -> dict[str, Any]:
+    """The checks every message passes: size, msgpack, map, version, type, sender."""
+    if len(payload) > MAX_PAYLOAD:
+        raise Rejected(MALFORMED, f"{len(payload)} bytes is more than {MAX_PAYLOAD}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises many kinds; every one means "not a message"
+        raise Rejected(MALFORMED, f"not msgpack ({type(exc).__name__})") from None
+    if type(body) is not dict:
+        raise Rejected(MALFORMED, f"a {type(body).__name__}, not a map")
+    version = body.get("v")
+    if type(version) is not int:
+        raise Rejected(MALFORMED, "no integer schema version 'v'")
+    if version != SCHEMA:
+        raise Rejected(VERSION, f"schema version {version}, this receiver speaks {SCHEMA}")
+    got = body.get("type")
+    if got != kind:
+        raise Rejected(MISADDRESSED, f"a {got!r} message on a {kind} key")
+    who = body.get("sender")
+    if who != sender:
+        raise Rejected(MISADDRESSED, f"sender {who!r} on a key of {sender!r}")
+    mac = body.get("mac")
+    if mac is not None and type(mac) is not bytes:
+        raise Rejected(MALFORMED, "mac: not bytes")
+    return body
+
+
+def _int(body: dict[str, Any], name: str, low: int, high: int) -> int:
+    value = body.get(name)
+    if type(value) is not int:
+        raise Rejected(MALFORMED, f"{name}: not an integer")
+    if not low <= value <= high:
+        raise Rejected(RANGE, f"{name} = {value} outside [{low}, {high}]")
+    return value
+
+
+def _float(body: dict[str, Any], name: str) -> float:
+    value = body.get(name)
+    kind = type(value)
+    if kind is not float:
+        if kind is not int:
+            raise Rejected(MALFORMED, f"{name}: not a number")
+        value = float(value)
+    if not math.isfinite(value):
+        raise Rejected(NON_FINITE, f"{name} = {value}")
+    return value
+
+
+def _floats(value: Any, name: str, length: int) -> list[float]:
+    if type(value) is not list:
+        raise Rejected(MALFORMED, f"{name}: not an array")
+    if len(value) != length:
+        raise Rejected(SHAPE, f"{name}: {len(value)} values, expected {length}")
+    out = value
+    for idx, v in enumerate(value):
+        kind = type(v)
+        if kind is not float:
+            if kind is not int:
+                raise Rejected(MALFORMED, f"{name}[{idx}]: not a number")
+            if out is value:
+                out = list(value)
+            out[idx] = v = float(v)
+        if not math.isfinite(v):
+            raise Rejected(NON_FINITE, f"{name}[{idx}] = {v}")
+    return out
+
+
+def _matrix(value: Any, name: str, rows: int, cols: int) -> FloatArray:
+    if type(value) is not list:
+        raise Rejected(MALFORMED, f"{name}: not an array")
+    if len(value) != rows:
+        raise Rejected(SHAPE, f"{name}: {len(value)} rows, expected {rows}")
+    return np.array([_floats(row, f"{name}[{r}]", cols) for r, row in enumerate(value)])
+
+
+def _str(body: dict[str, Any], name: str, *, default: str | None = None) -> str:
+    value = body.get(name, default)
+    if type(value) is not str or len(value) > MAX_STATUS:
+        raise Rejected(MALFORMED, f"{name}: not a string of ≤ {MAX_STATUS} characters")
+    return value
+
+
+def _qk(body: dict[str, Any], k_max: int) -> tuple[int, int]:
+    return _int(body, "q", 0, 1 << 31), _int(body, "k", 0, k_max)
+
+
+def decode_state(payload: bytes, robot: int, limits: Limits) -> StateMsg:
+    body = _unpack(payload, STATE, PLANT)
+    q, k = _qk(body, limits.samples)
+    held = body.get("held")
+    if type(held) is not bool:
+        raise Rejected(MALFORMED, "held: not a boolean")
+    return StateMsg(
+        robot,
+        q,
+        k,
+        _floats(body.get("x"), "x", 3),
+        _float(body, "rho"),
+        _floats(body.get("u"), "u", 2),
+        held,
+        _int(body, "rejected", 0, 1 << 31),
+    )
+
+
+def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
+    body = _unpack(payload, CMD, agent_name(robot))
+    q, k = _qk(body, limits.samples - 1)
+    u = _floats(body.get("u"), "u", 2)
+    if abs(u[0]) > limits.u_max or abs(u[1]) > limits.u_max:
+        raise Rejected(RANGE, f"u = {u} beyond ±{limits.u_max}")
+    solve_ms = _float(body, "solve_ms")
+    residual = _float(body, "residual")
+    if solve_ms < 0 or residual < 0:
+        raise Rejected(RANGE, "solve_ms and residual must be ≥ 0")
+    return CmdMsg(
+        robot,
+        q,
+        k,
+        u,
+        solve_ms,
+        residual,
+        _str(body, "status"),
+        _int(body, "stale", 0, limits.robots),
+        _int(body, "rejected", 0, 1 << 31),
+    )
+
+
+def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
+    body = _unpack(payload, PLAN, agent_name(robot))
+    q, k = _qk(body, limits.samples - 1)
+    return PlanMsg(
+        robot,
+        q,
+        k,
+        _floats(body.get("rho"), "rho", limits.plan_length(k)),
+        _floats(body.get("x"), "x", 3),
+    )
+
+
+def decode_control(payload: bytes) -> ControlMsg:
+    body = _unpack(payload, CONTROL, ORCHESTRATOR)
+    q, _ = _qk(body, 0)
+    command = body.get("command")
+    if command == START:
+        kind = body.get("kind")
+        if kind not in (INITIAL, LEARNING):
+            raise Rejected(MALFORMED, f"kind: {kind!r} is not {INITIAL!r} or {LEARNING!r}")
+        controller = body.get("controller")
+        if controller not in CONTROLLERS:
+            raise Rejected(MALFORMED, f"controller: {controller!r} is not one of {CONTROLLERS}")
+        raw = body.get("params")
+        if type(raw) is not dict or len(raw) > 16:
+            raise Rejected(MALFORMED, "params: not a map of ≤ 16 numbers")
+        params = {}
+        for name in raw:
+            if type(name) is not str:
+                raise Rejected(MALFORMED, "params: a key that is not a string")
+            params[name] = _float(raw, name)
+        return ControlMsg(q, START, kind, controller, params)
+    if command in (STOP, ABORT):
+        return ControlMsg(q, command, reason=_str(body, "reason", default=""))
+    raise Rejected(MALFORMED, f"command: {command!r} is not start, stop or abort")
+
+
+def decode_memory(payload: bytes, q: int, limits: Limits) -> StoredIteration:
+    body = _unpack(payload, MEMORY, ORCHESTRATOR)
+    got_q, _ = _qk(body, limits.samples)
+    if got_q != q:
+        raise Rejected(MISADDRESSED, f"iteration {got_q} in the reply to a query for {q}")
+    t = limits.samples
+    return StoredIteration(
+        q=q,
+        x=_matrix(body.get("x"), "x", t + 1, 3),
+        rho=np.array(_floats(body.get("rho"), "rho", t + 1)),
+        u=_matrix(body.get("u"), "u", t, 2),
+        cost_to_go=np.array(_floats(body.get("cost_to_go"), "cost_to_go", t + 1)),
+        phi=_float(body, "phi"),
+    )
+
+
+# --------------------------------------------------------------------------- receivers
+
+
+def newer(q: int, k: int, than: tuple[int, int] | None) -> bool:
+    """(q, k) comes after `than` (None: nothing received yet)."""
+    return than is None or (q, k) > than
+
+
+class Rejections:
+    """A receiver's rejection counts: logged once per key and reason, counted always."""
+
+    def __init__(self, who: str, logger: logging.Logger | None = None) -> None:
+        self.who = who
+        self.log = logger or log
+        self.by_reason: Counter[str] = Counter()
+        self.total = 0
+        self._pending = 0
+        self._logged: set[tuple[str, str]] = set()
+
+    def add(self, key: str, exc: Rejected) -> None:
+        self.by_reason[exc.reason] += 1
+        self.total += 1
+        self._pending += 1
+        if (key, exc.reason) not in self._logged:
+            self._logged.add((key, exc.reason))
+            self.log.warning(
+                "%s rejected a message on %s: %s (further ones on this key are counted, "
+                "not logged)",
+                self.who,
+                key,
+                exc,
+            )
+
+    def take(self) -> int:
+        """Rejections since the previous take (for the next report)."""
+        pending, self._pending = self._pending, 0
+        return pending

@@ -1,0 +1,250 @@
+"""What every process of the fleet shares: Zenoh options and configs, the event queue
+that callbacks feed, signals, and the scenario options a child is started with.
+
+Imports zenoh and the core only (no rich), so the agent and plant processes can use it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from types import FrameType
+from typing import Any, NoReturn
+
+import zenoh
+
+from ildmpc.scenario import Scenario, ScenarioError
+from orchestrator.options import positive_int, scenario_from_args
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+LOOPBACK = "127.0.0.1"
+
+
+class Terminated(Exception):
+    """SIGTERM arrived: unwind, close the session, exit."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """A child's argparse: a bad flag is one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+# --------------------------------------------------------------------------- options
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False) -> None:
+    """`--run-id` and the endpoint: `--listen` for the router, `--connect` for a client."""
+    parser.add_argument(
+        "--run-id", default=None, help="the run's key prefix is ildmpc/<run-id>/ (A–Z a–z 0–9 _ -)"
+    )
+    if router:
+        parser.add_argument(
+            "--listen",
+            default=None,
+            metavar="ENDPOINT",
+            help="the router's endpoint (default: tcp/127.0.0.1:<a free port>)",
+        )
+    else:
+        parser.add_argument(
+            "--connect",
+            required=True,
+            metavar="ENDPOINT",
+            help="the orchestrator's router, e.g. tcp/127.0.0.1:7447",
+        )
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a JSON5 Zenoh config to start from (deploy/); the endpoint options override it",
+    )
+
+
+def free_endpoint() -> str:
+    """A TCP endpoint on loopback whose port was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((LOOPBACK, 0))
+        return f"tcp/{LOOPBACK}:{s.getsockname()[1]}"
+
+
+def zenoh_config(
+    *,
+    mode: str,
+    listen: str | None = None,
+    connect: str | None = None,
+    base: Path | None = None,
+) -> zenoh.Config:
+    """A config for one process: loopback, no multicast scouting, no gossip, no shm."""
+    conf = zenoh.Config.from_file(str(base)) if base is not None else zenoh.Config()
+    conf.insert_json5("mode", f'"{mode}"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    conf.insert_json5("listen/endpoints", f'["{listen}"]' if listen else "[]")
+    if connect:
+        conf.insert_json5("connect/endpoints", f'["{connect}"]')
+    return conf
+
+
+# --------------------------------------------------------------------------- events
+
+
+class EventQueue:
+    """The one queue a process's main thread waits on; Zenoh callbacks only put here."""
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+
+    def put(self, *event: Any) -> None:
+        self._q.put(event)
+
+    def sample_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
+        """A subscriber callback: enqueue (tag, *extra, key, payload bytes)."""
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return on_sample
+
+    def liveliness_handler(self, tag: str = "alive") -> Callable[[zenoh.Sample], None]:
+        put = self._q.put
+
+        def on_token(sample: zenoh.Sample) -> None:
+            put((tag, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        return on_token
+
+    def get(self, timeout: float | None = None) -> tuple[Any, ...] | None:
+        """The next event, or None after `timeout` seconds (None: wait for ever)."""
+        try:
+            return (
+                self._q.get(timeout=timeout)
+                if timeout is None or timeout > 0
+                else (self._q.get_nowait())
+            )
+        except queue.Empty:
+            return None
+
+
+class Deadline:
+    """A point in monotonic time; `left()` is what remains of it (≥ 0)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.at = time.monotonic() + seconds
+
+    def left(self) -> float:
+        return max(0.0, self.at - time.monotonic())
+
+    def passed(self) -> bool:
+        return time.monotonic() >= self.at
+
+
+# --------------------------------------------------------------------------- processes
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated(signal.Signals(signum).name)
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM raises Terminated in the main thread; SIGINT stays KeyboardInterrupt."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def die_with_parent() -> None:
+    """Linux: this process gets SIGKILL when its parent dies (no orphaned children even
+    if the orchestrator is killed with SIGKILL). Elsewhere: nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            os._exit(EXIT_FAILURE)
+
+
+def configure_child_logging(role: str, verbosity: int) -> None:
+    level = logging.WARNING - 10 * min(verbosity, 2)
+    logging.basicConfig(level=level, format=f"{role}: %(levelname)s %(message)s", stream=sys.stderr)
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario options a child gets from the orchestrator, so both build the same one."""
+    parser.add_argument("--scenario", required=True, help="a built-in name or a TOML file")
+    parser.add_argument("--robots", type=positive_int, default=None)
+    parser.add_argument("--nominal", action="store_true")
+    parser.add_argument("--samples", type=positive_int, default=None)
+
+
+def shorten(scenario: Scenario, samples: int | None) -> Scenario:
+    """The scenario with T = samples (for short runs), checked like the file's T."""
+    if samples is None or samples == scenario.samples:
+        return scenario
+    if samples < max(2, scenario.horizon):
+        raise ScenarioError(
+            scenario.source,
+            "samples",
+            f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
+        )
+    return replace(scenario, samples=samples)
+
+
+def child_scenario(args: argparse.Namespace) -> Scenario:
+    return shorten(scenario_from_args(args), args.samples)
+
+
+def child_scenario_argv(args: argparse.Namespace) -> list[str]:
+    """The options that make a child build exactly the orchestrator's scenario."""
+    name = args.scenario
+    if Path(name).exists():  # a file: pass it absolute; a built-in name stays a name
+        name = str(Path(name).resolve())
+    argv = ["--scenario", name]
+    if args.robots is not None:
+        argv += ["--robots", str(args.robots)]
+    if args.nominal:
+        argv.append("--nominal")
+    if getattr(args, "samples", None) is not None:
+        argv += ["--samples", str(args.samples)]
+    return argv
+
+
+def run_main(
+    role: str,
+    parser: argparse.ArgumentParser,
+    body: Callable[[argparse.Namespace], int],
+    argv: Sequence[str] | None,
+) -> int:
+    """The shared `main` of a child: parse, set up, run, and turn bad input into exit 2."""
+    die_with_parent()
+    args = parser.parse_args(argv)
+    configure_child_logging(role, args.verbose)
+    install_signal_handlers()
+    try:
+        return body(args)
+    except ScenarioError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (KeyboardInterrupt, Terminated):
+        log.info("%s: stopped by a signal", role)
+        return EXIT_OK
