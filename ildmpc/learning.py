@@ -7,7 +7,7 @@ Each robot, on its own data only:
    X^q(k+1) − X^p(k+1) = A(λ) ΔX(k) + B(λ) ΔU(k)   (beyond the paper: its future work);
 2. learns the repetitive one-step prediction error of its best stored iteration under that
    model, e(t) = X(t+1) − Â X(t) − B̂ U(t), and adds it to the prediction model;
-3. keeps the few stored iterations of lowest Φ_i as its safe set: their states at each
+3. keeps the few stored iterations of lowest fleet Φ as its safe set: their states at each
    sample span the terminal set of ILDMPC and their cost-to-go is its terminal cost
    (Learning MPC's convex safe set, which generalises the paper's closed-loop constraint).
 """
@@ -80,8 +80,13 @@ def prediction_residuals(model: LinearModel, it: StoredIteration) -> FloatArray:
 
 
 def select_safe_set(stored: Sequence[StoredIteration], size: int) -> list[StoredIteration]:
-    """The `size` stored iterations of lowest Φ_i, best first."""
-    return sorted(stored, key=lambda s: s.phi)[:size]
+    """The `size` stored iterations of lowest fleet Φ, best first (ties: the later one).
+
+    The fleet's Φ, not the robot's own Φ_i: every robot must follow the same iterations,
+    or robot i steers towards one iteration's path parameters while its neighbours steer
+    towards another's, and the coupling cost that none of them sees alone explodes.
+    """
+    return sorted(stored, key=lambda s: (s.fleet_phi, -s.q))[:size]
 
 
 @dataclass

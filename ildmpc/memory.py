@@ -84,6 +84,7 @@ class Iteration:
             u=r.u,
             cost_to_go=self.cost_to_go[i],
             phi=float(self.phi_per_robot[i]),
+            fleet_phi=self.phi,
         )
 
 
@@ -97,3 +98,4 @@ class StoredIteration:
     u: FloatArray  # (T, 2)
     cost_to_go: FloatArray  # (T+1,) Σ_{s≥t} Ψ_i, neighbours' realised ρ included
     phi: float  # Φ_i^q = cost_to_go[0]
+    fleet_phi: float  # Φ^q = Σ_i Φ_i^q, which every robot is told when the iteration ends

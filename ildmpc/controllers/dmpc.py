@@ -12,13 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
-from ildmpc.controllers.sparse import (
-    Layout,
-    OsqpProblem,
-    Triplets,
-    add_dynamics,
-    dynamics_rhs,
-)
+from ildmpc.controllers.condensed import DenseQP, Prediction
 from ildmpc.model import LinearModel
 from ildmpc.scenario import Scenario
 
@@ -35,37 +29,32 @@ class DMPCController(RobotController):
         self.input_weight = input_weight
         self.coupling_weight = settings.coupling_weight
 
-    def _build(self, n_h: int) -> tuple[Layout, OsqpProblem]:
-        lay = Layout(n_h)
-        diag = np.zeros(lay.size)
-        diag[: 3 * n_h] = 2.0 * self.state_weight
-        diag[3 * n_h : 4 * n_h] = 2.0 * self.coupling_weight * len(self.neighbours)
-        diag[lay.u_all] = 2.0 * self.input_weight
-        m = Triplets()
-        add_dynamics(m, lay, self.model)
-        box = m.new_rows(2 * n_h)
-        for n in range(2 * n_h):
-            m.add(box + n, lay.u_all.start + n, 1.0)
-        lower = np.concatenate([np.zeros(4 * n_h), np.full(2 * n_h, -self.u_max)])
-        upper = np.concatenate([np.zeros(4 * n_h), np.full(2 * n_h, self.u_max)])
-        problem = OsqpProblem(
-            sp.diags(diag, format="csc"), np.zeros(lay.size), m.matrix(lay.size), lower, upper
+    def _build(self, n_h: int) -> tuple[Prediction, DenseQP]:
+        pred = Prediction.build(self.model, n_h)
+        s, w, n_j = self.state_weight, self.coupling_weight, len(self.neighbours)
+        hessian = 2.0 * (
+            s * pred.G.T @ pred.G
+            + self.input_weight * np.eye(2 * n_h)
+            + w * n_j * pred.L.T @ pred.L
         )
-        return lay, problem
+        box = np.full(2 * n_h, self.u_max)
+        return pred, DenseQP(hessian, sp.identity(2 * n_h, format="csc"), -box, box)
 
     def _solve(
         self,
-        problem: tuple[Layout, OsqpProblem],
+        problem: tuple[Prediction, DenseQP],
         k: int,
         n_h: int,
         x: FloatArray,
         rho: float,
         targets: FloatArray,
     ) -> RawSolution:
-        lay, qp = problem
-        rhs = dynamics_rhs(lay, self.model, x, rho, np.zeros((n_h, 3)))
-        qp.lower[: 4 * n_h] = rhs
-        qp.upper[: 4 * n_h] = rhs
-        qp.q[3 * n_h : 4 * n_h] = -2.0 * self.coupling_weight * targets[1:]
-        z, status, cost = qp.solve(q=qp.q, l=qp.lower, u=qp.upper)
-        return RawSolution(z[lay.u_all].reshape(n_h, 2), status, cost=cost)
+        pred, qp = problem
+        free_x = pred.F @ x
+        free_rho = rho + np.arange(1, n_h + 1) * self.model.rho_rate
+        n_j = len(self.neighbours)
+        q = 2.0 * self.state_weight * pred.G.T @ free_x + 2.0 * self.coupling_weight * (
+            pred.L.T @ (n_j * free_rho - targets[1:])
+        )
+        z, status = qp.solve(q)
+        return RawSolution(z.reshape(n_h, 2), status)

@@ -2,40 +2,40 @@
 
 At iteration q, sample k, horizon N:
 
-    min  Σ_{t=k+1}^{k+N−1} Ψ_i(X(t|k), ρ(t|k)) + Σ_l μ_l Q_i^l(k+N) + W ‖s‖₁ + ε ‖U‖²
+    min  Σ_{t=k+1}^{k+N−1} Ψ_i(X(t|k), ρ(t|k)) + Σ_l μ_l Q_i^l(k+N) + W ‖s‖² + ε ‖U‖²
     s.t. X(t+1|k) = Â X(t|k) + B̂ U(t|k) + e(t)          (identified model + learned error)
          ρ(t+1|k) = ρ(t|k) + C U(t|k) + D [v^r, ω^r]ᵀ    (eq. (9))
          X(k|k) = X(k), ρ(k|k) = ρ(k), |U| ≤ u_max
-         [X(k+N|k); ρ(k+N|k)] = Σ_l μ_l [X^l(k+N); ρ^l(k+N)] + s,   μ ≥ 0, Σ_l μ_l = 1
+         [X(k+N|k); ρ(k+N|k)] − Σ_l μ_l [X^l(k+N); ρ^l(k+N)] = s,   μ ≥ 0, Σ_l μ_l = 1
 
-where l runs over the safe set (stored iterations of lowest Φ_i) and Q_i^l is their
-cost-to-go. With one stored iteration this is the paper's constraint
-X(k+N|k) = X^{q−1}(k+N), ρ(k+N|k) = ρ^{q−1}(k+N), held softly by an exact (L1) penalty so
-that every solve has a solution; with an exact model the slack is zero and, as in
-Learning MPC, the closed-loop cost cannot exceed the safe set's (Theorem 2).
+where l runs over the safe set (the stored iterations of lowest fleet Φ, best first) and Q_i^l
+is their cost-to-go. With one stored iteration this is the paper's closed-loop constraint
+X(k+N|k) = X^{q−1}(k+N), ρ(k+N|k) = ρ^{q−1}(k+N), held by a stiff penalty on the slack s so
+that every solve has a solution. With an exact model the slack is of the order of 1/W and,
+as in Learning MPC, the closed-loop cost cannot exceed the safe set's (Theorem 2).
+
+The states are eliminated (condensed form), z = [U, μ, s]; the terminal condition stays an
+equality row, where OSQP handles it well (as a stiff term of P it slows ADMM down badly).
+The terminal point is written relative to the best stored iteration's,
+Σ_l μ_l Y_l = Y_0 + Σ_l μ_l (Y_l − Y_0), which keeps the numbers small (ρ can be in the tens).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import NDArray
 
 from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
-from ildmpc.controllers.sparse import (
-    Layout,
-    OsqpProblem,
-    Triplets,
-    add_dynamics,
-    dynamics_rhs,
-    entry_indices,
-)
+from ildmpc.controllers.condensed import DenseQP, Prediction
 from ildmpc.memory import StoredIteration
 from ildmpc.model import LinearModel
 from ildmpc.scenario import Scenario
 
-SLACKS = 4  # X (3) and ρ (1) at the end of the horizon, each as s⁺ − s⁻
+TERMINAL = 4  # [X(k+N); ρ(k+N)]
 
 
 class ILDMPCController(RobotController):
@@ -58,87 +58,111 @@ class ILDMPCController(RobotController):
         self.offsets = offsets  # (T, 3) learned one-step error e(t)
         self.epsilon = settings.input_regularisation
         self.penalty = settings.terminal_penalty
-        # Terminal points and cost-to-go of the safe set, (L, T+1, 4) and (L, T+1).
-        self.terminal_points = np.stack([np.column_stack([s.x, s.rho]) for s in self.safe_set])
+        # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1).
+        points = np.stack([np.column_stack([s.x, s.rho]) for s in self.safe_set])
+        self.best_point = points[0]
+        self.spread = points - points[0]  # Y_l − Y_0, zero for l = 0
         self.terminal_costs = np.stack([s.cost_to_go for s in self.safe_set])
 
     def prediction_offset(self, s: int) -> FloatArray:
         return self.offsets[s]
 
-    def _build(self, n_h: int) -> tuple[Layout, OsqpProblem, int, np.ndarray]:
-        n_l = len(self.safe_set)
-        lay = Layout(n_h, n_extra=n_l + SLACKS)
-        mu = lay.extra
-        slack = mu + n_l
-
-        diag = np.full(lay.size, 2.0 * self.epsilon)
-        diag[: 3 * (n_h - 1)] = 2.0  # ‖X(t)‖², t = 1 … N−1
-        diag[3 * n_h : 4 * n_h - 1] = 2.0 * len(self.neighbours)  # coupling, t = 1 … N−1
-        diag[slack : slack + SLACKS] = 2.0 * self.penalty
-        q = np.zeros(lay.size)
-
-        m = Triplets()
-        add_dynamics(m, lay, self.model)
-        terminal = m.new_rows(SLACKS)
-        end_columns = [*range(lay.x(n_h).start, lay.x(n_h).stop), lay.r(n_h)]
-        mu_rows, mu_cols = [], []
-        for a, col in enumerate(end_columns):
-            m.add(terminal + a, col, 1.0)
-            m.add(terminal + a, slack + a, -1.0)
-            for l in range(n_l):
-                m.add(terminal + a, mu + l, -1.0)  # placeholder, replaced every sample
-                mu_rows.append(terminal + a)
-                mu_cols.append(mu + l)
-        simplex = m.new_rows(1)
-        for l in range(n_l):
-            m.add(simplex, mu + l, 1.0)
-        bounds = m.new_rows(2 * n_h + n_l)
-        for n in range(2 * n_h):
-            m.add(bounds + n, lay.u_all.start + n, 1.0)
-        for n in range(n_l):
-            m.add(bounds + 2 * n_h + n, mu + n, 1.0)
-
-        inf = np.inf
+    def _build(self, n_h: int) -> _Horizon:
+        pred = Prediction.build(self.model, n_h)
+        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), len(self.neighbours)
+        n_z = n_u + n_l + TERMINAL
+        stage = slice(0, 3 * (n_h - 1))  # X(1) … X(N−1); ρ(1) … ρ(N−1) likewise
+        g1, l1 = pred.G[stage], pred.L[: n_h - 1]
+        gt = np.vstack([pred.G[3 * (n_h - 1) :], pred.L[n_h - 1 :]])  # [X(N); ρ(N)] in U
+        p = np.zeros((n_z, n_z))
+        p[:n_u, :n_u] = 2.0 * (g1.T @ g1 + n_j * l1.T @ l1 + self.epsilon * np.eye(n_u))
+        p[n_u : n_u + n_l, n_u : n_u + n_l] = 2.0 * self.epsilon * np.eye(n_l)
+        p[n_u + n_l :, n_u + n_l :] = 2.0 * self.penalty * np.eye(TERMINAL)
+        # Rows: U box, μ ≥ 0, Σ μ = 1, then gt U − Δ μ − s = −c (Δ refreshed every sample).
+        # Placeholders keep Δ's entries in the pattern; a one-iteration set has Δ = 0.
+        placeholder = np.ones((TERMINAL, n_l)) if n_l > 1 else np.zeros((TERMINAL, n_l))
+        terminal = np.hstack([gt, placeholder, -np.eye(TERMINAL)])
+        a = sp.csc_matrix(
+            np.vstack(
+                [
+                    np.hstack([np.eye(n_u + n_l), np.zeros((n_u + n_l, TERMINAL))]),
+                    np.concatenate([np.zeros(n_u), np.ones(n_l), np.zeros(TERMINAL)])[None, :],
+                    terminal,
+                ]
+            )
+        )
+        first = n_u + n_l + 1
+        delta_idx = (
+            np.array(
+                [  # where Δ sits in a.data, row by row (CSC: rows ascending)
+                    a.indptr[n_u + col] + row for row in range(TERMINAL) for col in range(n_l)
+                ]
+            )
+            + 2
+        )  # each μ column holds its bound row and the Σ μ row first
         lower = np.concatenate(
-            [
-                np.zeros(4 * n_h + SLACKS),
-                [1.0],
-                np.full(2 * n_h, -self.u_max),
-                np.zeros(n_l),
-            ]
+            [np.full(n_u, -self.u_max), np.zeros(n_l), [1.0], np.zeros(TERMINAL)]
         )
         upper = np.concatenate(
-            [
-                np.zeros(4 * n_h + SLACKS),
-                [1.0],
-                np.full(2 * n_h, self.u_max),
-                np.full(n_l, inf),
-            ]
+            [np.full(n_u, self.u_max), np.full(n_l, np.inf), [1.0], np.zeros(TERMINAL)]
         )
-        matrix = m.matrix(lay.size)
-        mu_idx = entry_indices(matrix, mu_rows, mu_cols)
-        problem = OsqpProblem(sp.diags(diag, format="csc"), q, matrix, lower, upper)
-        return lay, problem, terminal, mu_idx
+        # Everything the per-sample vectors need, folded into as few products as possible.
+        steps = np.arange(1, n_h + 1)
+        return _Horizon(
+            qp=DenseQP(p, a, lower, upper, polish=True),
+            q_x=2.0 * g1.T @ pred.F[stage],
+            q_e=2.0 * g1.T @ pred.E[stage],
+            q_rho=2.0 * l1.T,
+            end_x=np.vstack([pred.F[3 * (n_h - 1) :], np.zeros((1, 3))]),
+            end_e=np.vstack([pred.E[3 * (n_h - 1) :], np.zeros((1, 3 * n_h))]),
+            rho_steps=steps * self.model.rho_rate,
+            first=first,
+            delta_idx=delta_idx,
+        )
 
     def _solve(
         self,
-        problem: tuple[Layout, OsqpProblem, int, np.ndarray],
+        problem: _Horizon,
         k: int,
         n_h: int,
         x: FloatArray,
         rho: float,
         targets: FloatArray,
     ) -> RawSolution:
-        lay, qp, _terminal, mu_idx = problem
-        n_l = len(self.safe_set)
+        h = problem
+        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), len(self.neighbours)
         end = k + n_h
-        rhs = dynamics_rhs(lay, self.model, x, rho, self.offsets[k:end])
-        qp.lower[: 4 * n_h] = rhs
-        qp.upper[: 4 * n_h] = rhs
-        qp.q[3 * n_h : 4 * n_h - 1] = -2.0 * targets[1:n_h]  # Σ_j (ρ − ρ_j − ρ_ij^r)²
-        qp.q[lay.extra : lay.extra + n_l] = self.terminal_costs[:, end]
-        # Rows are X(N) components then ρ(N); within each row one entry per stored l.
-        ax = -self.terminal_points[:, end, :].T.ravel()
-        z, status, cost = qp.solve(q=qp.q, l=qp.lower, u=qp.upper, Ax=ax, Ax_idx=mu_idx)
-        residual = float(np.max(np.abs(z[lay.extra + n_l :])))
-        return RawSolution(z[lay.u_all].reshape(n_h, 2), status, residual, cost)
+        e = self.offsets[k:end].ravel()
+        free_rho = rho + h.rho_steps
+        q = np.zeros(n_u + n_l + TERMINAL)
+        q[:n_u] = h.q_x @ x + h.q_e @ e + h.q_rho @ (n_j * free_rho[:-1] - targets[1:n_h])
+        q[n_u : n_u + n_l] = self.terminal_costs[:, end]
+        # The input-free prediction's end, relative to the best stored terminal point.
+        ct = h.end_x @ x + h.end_e @ e - self.best_point[end]
+        ct[3] += free_rho[-1]
+        h.qp.lower[h.first :] = -ct
+        h.qp.upper[h.first :] = -ct
+        if n_l > 1:
+            delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
+            z, status = h.qp.solve(
+                q, l=h.qp.lower, u=h.qp.upper, Ax=delta.ravel(), Ax_idx=h.delta_idx
+            )
+        else:  # a one-iteration safe set: Δ = 0 for ever, only vectors change
+            z, status = h.qp.solve(q, l=h.qp.lower, u=h.qp.upper)
+        slack = z[n_u + n_l :]
+        return RawSolution(z[:n_u].reshape(n_h, 2), status, float(np.max(np.abs(slack))))
+
+
+@dataclass(frozen=True)
+class _Horizon:
+    """One horizon length's QP and the matrices that turn a sample into its vectors."""
+
+    qp: DenseQP
+    q_x: FloatArray  # q of the inputs from X(k)
+    q_e: FloatArray  # … from the learned offsets e(k … k+N−1)
+    q_rho: FloatArray  # … from the coupling residual
+    end_x: FloatArray  # [X(k+N); ρ(k+N)] (no input) from X(k)
+    end_e: FloatArray  # … from the offsets
+    rho_steps: FloatArray  # t · rate, t = 1 … N
+    first: int  # first terminal row
+    delta_idx: NDArray[np.int64]

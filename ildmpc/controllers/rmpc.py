@@ -17,24 +17,9 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
+from ildmpc.controllers.condensed import Prediction
 from ildmpc.model import LinearModel, vertex_models
 from ildmpc.scenario import Scenario
-
-
-def condensed_prediction(model: LinearModel, n_h: int) -> tuple[FloatArray, FloatArray]:
-    """F (3N, 3) and G (3N, 2N) with [X(1); …; X(N)] = F x0 + G [U(0); …; U(N−1)]."""
-    f = np.zeros((3 * n_h, 3))
-    g = np.zeros((3 * n_h, 2 * n_h))
-    power = np.eye(3)
-    for t in range(n_h):
-        power = model.A @ power
-        f[3 * t : 3 * t + 3] = power
-    for t in range(n_h):  # block row t is X(t+1)
-        a_pow = np.eye(3)
-        for s in range(t, -1, -1):  # U(s) reaches X(t+1) through A^{t−s} B
-            g[3 * t : 3 * t + 3, 2 * s : 2 * s + 2] = a_pow @ model.B
-            a_pow = model.A @ a_pow
-    return f, g
 
 
 class _Problem:
@@ -82,7 +67,8 @@ class RMPCController(RobotController):
         root = 2.0 * np.sqrt(self.state_weight)
         cone_rows = 3 * n_h + 2
         for vertex in self.vertices:
-            f, g = condensed_prediction(vertex, n_h)
+            pred = Prediction.build(vertex, n_h)
+            f, g = pred.F, pred.G
             fs.append(root * f)
             gs.append(root * g)
             block = np.zeros((cone_rows, n_z))

@@ -1,0 +1,95 @@
+"""Condensed predictions and the small dense QP that DMPC and ILDMPC solve with OSQP.
+
+The model is linear, so the states over the horizon are an affine function of the inputs:
+[X(1); …; X(N)] = F x0 + G U + E e, with e the learned one-step offsets, and
+ρ(t) = ρ(0) + t·rate + (L U)_t. Eliminating the states leaves a QP in the 2N inputs (plus
+ILDMPC's few safe-set weights) with box constraints: an order of magnitude fewer
+variables than the sparse form and a problem OSQP solves in a few dozen iterations. Every
+matrix is built once per horizon length; a sample updates vectors (and, for a safe set of
+more than one iteration, the few entries of P that couple inputs and weights).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ildmpc.controllers.base import SOLVED
+from ildmpc.model import LinearModel
+
+FloatArray = NDArray[np.float64]
+
+OSQP_SETTINGS = {
+    "verbose": False,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "max_iter": 10000,
+    "polishing": False,
+    "warm_starting": True,
+}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """F (3N, 3), G (3N, 2N), E (3N, 3N) and L (N, 2N) of one model and horizon."""
+
+    F: FloatArray
+    G: FloatArray
+    E: FloatArray
+    L: FloatArray
+
+    @classmethod
+    def build(cls, model: LinearModel, n_h: int) -> Prediction:
+        powers = [np.eye(3)]
+        for _ in range(n_h):
+            powers.append(model.A @ powers[-1])
+        f = np.vstack(powers[1:])
+        g = np.zeros((3 * n_h, 2 * n_h))
+        e = np.zeros((3 * n_h, 3 * n_h))
+        lc = np.zeros((n_h, 2 * n_h))
+        for t in range(n_h):  # block row t is X(t+1)
+            for s in range(t + 1):  # U(s) and e(s) reach X(t+1) through A^{t−s}
+                g[3 * t : 3 * t + 3, 2 * s : 2 * s + 2] = powers[t - s] @ model.B
+                e[3 * t : 3 * t + 3, 3 * s : 3 * s + 3] = powers[t - s]
+                lc[t, 2 * s : 2 * s + 2] = model.C
+        return cls(F=f, G=g, E=e, L=lc)
+
+
+class DenseQP:
+    """min ½ zᵀPz + qᵀz s.t. l ≤ Az ≤ u, P dense, set up once and updated per sample."""
+
+    def __init__(
+        self,
+        p: FloatArray,
+        a: sp.csc_matrix,
+        lower: FloatArray,
+        upper: FloatArray,
+        *,
+        polish: bool = False,
+    ) -> None:
+        self.n = len(p)
+        self.lower, self.upper = lower.copy(), upper.copy()
+        self.solver = osqp.OSQP()
+        # Polishing refines the point on its active set; OSQP 1.x prints a line to stdout
+        # whenever it finds none, so only problems with equality rows ask for it.
+        self.solver.setup(
+            sp.triu(sp.csc_matrix(p), format="csc"),
+            np.zeros(self.n),
+            a,
+            lower,
+            upper,
+            **{**OSQP_SETTINGS, "polishing": polish},
+        )
+
+    def solve(self, q: FloatArray, **updates: object) -> tuple[FloatArray, str]:
+        """Solve with a new q (and, if given, new l, u, Ax/Ax_idx)."""
+        self.solver.update(q=q, **updates)
+        result = self.solver.solve(raise_error=False)
+        status = str(result.info.status)
+        if status.startswith(SOLVED):  # "solved inaccurate" is still a usable point
+            return result.x, status
+        return np.full(self.n, np.nan), status

@@ -1,0 +1,104 @@
+"""The three controllers on real solvers: usable inputs, RMPC's vertex feasibility,
+identification of the uncertainty (algorithm.md §4, §5, §7.3–4)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ildmpc.controllers import RMPCController, make_controller
+from ildmpc.iteration import IterationSpec
+from ildmpc.learning import RobotLearner, identify_uncertainty
+from ildmpc.model import nominal_model
+from ildmpc.plans import NeighbourPlan, predict
+from ildmpc.scenario import load_scenario
+from ildmpc.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def short_lane_change():
+    return replace(load_scenario("lane-change"), samples=60)
+
+
+@pytest.mark.parametrize("controller", ["dmpc", "rmpc", "ildmpc"])
+def test_every_input_is_finite_and_within_bounds(short_lane_change, controller) -> None:
+    result = simulate(short_lane_change, controller, 2)
+    for it in result.iterations:
+        for r in it.robots:
+            assert np.all(np.isfinite(r.u))
+            assert np.max(np.abs(r.u)) <= short_lane_change.u_max
+            assert np.all(np.isfinite(r.terminal_residual))
+            assert r.failed_solves == 0
+
+
+def test_rmpc_plan_is_feasible_for_all_four_vertices(short_lane_change) -> None:
+    s = short_lane_change
+    ctrl = RMPCController(s, 0, nominal_model(s.robots[0], s.dt), input_weight=0.5)
+    assert len(ctrl.vertices) == 4
+    rng = np.random.default_rng(3)
+    for k in (0, 17, s.samples - 3):
+        x = s.robots[0].x0 + rng.normal(scale=0.2, size=3)
+        preds = {
+            j: predict(
+                NeighbourPlan.initial(s.robots[j].rho0, s.robots[j].rho_rate), k, ctrl.horizon(k)
+            )
+            for j in ctrl.neighbours
+        }
+        result = ctrl.solve(k, x, s.robots[0].rho0, preds)
+        assert result.success
+        assert np.max(np.abs(result.u_plan)) <= s.u_max
+        # Each vertex's predicted cost lies under the epigraph variable γ.
+        assert np.all(ctrl.last_vertex_costs <= ctrl.last_gamma * (1 + 1e-6) + 1e-9)
+        # … and the worst vertex is (nearly) active: γ is the max, not slack.
+        assert ctrl.last_vertex_costs.max() == pytest.approx(ctrl.last_gamma, rel=1e-4)
+
+
+def test_identification_recovers_the_true_uncertainty_from_two_runs(short_lane_change) -> None:
+    s = short_lane_change
+    result = simulate(s, "ildmpc", 0)  # the two initial DMPC runs only
+    for i, robot in enumerate(s.robots):
+        stored = [it.robot_memory(i) for it in result.iterations]
+        ident = identify_uncertainty(robot, s.dt, stored, np.zeros(2), 0.5)
+        assert ident.updated
+        np.testing.assert_allclose(ident.lam, robot.lam, atol=1e-8)
+
+
+def test_identification_keeps_its_estimate_when_iterations_are_identical(
+    short_lane_change,
+) -> None:
+    s = short_lane_change
+    it = simulate(s, "dmpc").iterations[0]
+    same = [it.robot_memory(0), replace(it.robot_memory(0), q=1)]
+    previous = np.array([0.1, -0.2])
+    ident = identify_uncertainty(s.robots[0], s.dt, same, previous, 0.5)
+    assert not ident.updated
+    np.testing.assert_array_equal(ident.lam, previous)
+
+
+def test_ildmpc_terminal_constraint_is_met_with_an_exact_model(short_lane_change) -> None:
+    s = short_lane_change
+    result = simulate(s, "ildmpc", 1)
+    learning = result.iterations[-1]
+    assert learning.kind == "learning"
+    worst = max(float(r.terminal_residual.max()) for r in learning.robots)
+    assert worst < 1e-3  # the slack of a 1e6 quadratic penalty, not a violated constraint
+    learner = RobotLearner(s, 0)
+    for it in result.iterations[:2]:
+        learner.remember(it.robot_memory(0))
+    ctrl = make_controller(s, 0, IterationSpec(2, "learning", "ildmpc"), learner)
+    assert ctrl.safe_set[0].fleet_phi == min(it.phi for it in result.iterations[:2])
+
+
+def test_the_pure_core_imports_no_network_ui_or_storage() -> None:
+    code = (
+        "import sys, ildmpc.simulate, ildmpc.controllers, ildmpc.summary, ildmpc.formation;"
+        "print(sorted(m for m in ('zenoh', 'rich', 'sqlite3') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == "[]"

@@ -1,0 +1,124 @@
+"""Scenario files: the paper's numbers, validation, and one-line errors with exit 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ildmpc.formation import scale_formation
+from ildmpc.scenario import ScenarioError, load_scenario
+
+PAPER_ADJACENCY = [
+    [0, 1, 0, 0, 1],
+    [1, 0, 1, 0, 0],
+    [0, 1, 0, 0, 0],
+    [0, 0, 1, 0, 1],
+    [1, 0, 0, 1, 0],
+]
+
+
+def test_lane_change_holds_the_papers_numbers() -> None:
+    s = load_scenario("lane-change")
+    assert s.n == 5 and s.dt == 0.1 and s.samples == 200
+    np.testing.assert_array_equal(s.adjacency, PAPER_ADJACENCY)
+    assert [r.rho0 for r in s.robots] == [10, 20, 30, 15, 25]
+    refs = {(0, 1): -10, (1, 2): -10, (2, 3): 15, (3, 4): -10, (4, 0): 15}
+    for (i, j), v in refs.items():
+        if s.adjacency[i, j]:
+            assert s.rho_ref[i, j] == v
+        if s.adjacency[j, i]:
+            assert s.rho_ref[j, i] == -v
+    np.testing.assert_array_equal(s.robots[0].x0, [-0.2, 0.5, 0.25])
+    assert all(list(r.lam) == [-0.3, 0.5] for r in s.robots)
+    assert all(list(r.C) == [-0.2, 0.1] == list(r.D) for r in s.robots)
+
+
+def test_concentric_circles_holds_the_papers_numbers() -> None:
+    s = load_scenario("concentric-circles")
+    assert [r.path.radius for r in s.robots] == [0.25, 0.5, 0.75, 1.0, 1.25]
+    assert np.all(s.rho_ref == 0)
+    for r in s.robots:
+        assert r.v_ref == pytest.approx(r.path.radius * np.pi / 20)
+        assert list(r.lam) == [0.5, -0.5]
+
+
+def write(tmp_path: Path, old: str, new: str) -> Path:
+    path = tmp_path / "bad.toml"
+    base = Path(load_scenario("line").source).read_text()
+    assert old in base
+    path.write_text(base.replace(old, new))
+    return path
+
+
+@pytest.mark.parametrize(
+    "old, new, field",
+    [
+        ("horizon = 8", "horizon = 0", "horizon"),
+        ("horizon = 8", "horizon = 900", "horizon"),
+        ("u_max = 1.5", "u_max = -1", "u_max"),
+        ("horizon = 8", "horizon = 8\nbogus = 1", "bogus"),
+        ("horizon = 8", 'horizon = "ten"', "horizon"),
+        ("lam = [0.2, -0.35]", "lam = [0.2]", "lam"),
+    ],
+)
+def test_invalid_fields_are_named(tmp_path: Path, old: str, new: str, field: str) -> None:
+    path = write(tmp_path, old, new)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(str(path))
+    assert err.value.field_name.endswith(field)
+    assert str(path) in str(err.value)
+
+
+def test_bad_robot_row_and_adjacency(tmp_path: Path) -> None:
+    text = Path(load_scenario("line").source).read_text()
+    path = tmp_path / "r.toml"
+    path.write_text(text.replace("x0 = [0.3, -0.2, 0.1]", "x0 = [0.3, nan, 0.1]"))
+    with pytest.raises(ScenarioError, match=r"robots\[1\]\.x0"):
+        load_scenario(str(path))
+    path.write_text(text.replace("[0, 1, 1, 1],", "[1, 1, 1, 1],"))
+    with pytest.raises(ScenarioError, match="own neighbour"):
+        load_scenario(str(path))
+
+
+def test_cli_reports_bad_input_in_one_line_with_exit_2(tmp_path: Path) -> None:
+    path = write(tmp_path, "horizon = 8", "horizon = 0")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "orchestrator",
+            "simulate",
+            "--scenario",
+            str(path),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "horizon" in lines[0] and str(path) in lines[0]
+    assert "Traceback" not in proc.stderr
+    flag = subprocess.run(
+        [sys.executable, "-m", "orchestrator", "simulate", "--iterations", "zero"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert flag.returncode == 2 and len(flag.stderr.strip().splitlines()) == 1
+
+
+def test_scaled_formation_is_a_valid_connected_scenario() -> None:
+    s = scale_formation(load_scenario("concentric-circles"), 12)
+    assert s.n == 12 and s.adjacency.shape == (12, 12)
+    assert all(s.adjacency[i].any() for i in range(12))
+    assert s.robots[11].path.radius == pytest.approx(3.0)
+    lane = scale_formation(load_scenario("lane-change"), 7)
+    rho0 = [r.rho0 for r in lane.robots]
+    np.testing.assert_allclose(lane.rho_ref, (np.subtract.outer(rho0, rho0)) * lane.adjacency)

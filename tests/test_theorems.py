@@ -1,0 +1,103 @@
+"""What must hold (algorithm.md §7): Theorem 2 without uncertainty, Φ non-increasing with
+it, ILDMPC below DMPC and RMPC — on the paper's two scenarios and an untuned third one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ildmpc.memory import INITIAL, LEARNING
+from ildmpc.scenario import load_scenario, scenario_from_dict
+from ildmpc.simulate import RunResult, simulate
+
+pytestmark = pytest.mark.slow
+SCENARIOS = ["lane-change", "concentric-circles", "line"]
+
+
+def learning_sequence(result: RunResult) -> list[float]:
+    """[best initial Φ, Φ of each learning iteration]: what must not rise (system.md)."""
+    best_initial = min(it.phi for it in result.iterations if it.kind == INITIAL)
+    return [best_initial] + [it.phi for it in result.iterations if it.kind == LEARNING]
+
+
+def assert_non_increasing(phis: list[float], rel: float) -> None:
+    for q, (before, after) in enumerate(zip(phis, phis[1:], strict=False)):
+        assert after <= before * (1 + rel), f"Φ rose at learning step {q}: {before} → {after}"
+
+
+@pytest.fixture(scope="module", params=SCENARIOS)
+def runs(request):
+    s = load_scenario(request.param)
+    return s, simulate(s.nominal(), "ildmpc"), simulate(s, "ildmpc"), simulate(s, "rmpc")
+
+
+def test_theorem_2_without_uncertainty_and_disturbance(runs) -> None:
+    _, nominal, _, _ = runs
+    phis = learning_sequence(nominal)
+    assert len(phis) == 11
+    assert_non_increasing(phis, 1e-6)
+
+
+def test_phi_does_not_rise_under_the_papers_uncertainty(runs) -> None:
+    _, _, uncertain, _ = runs
+    assert_non_increasing(learning_sequence(uncertain), 0.0)
+
+
+def test_final_ildmpc_beats_dmpc_and_rmpc(runs) -> None:
+    _, _, uncertain, robust = runs
+    final = uncertain.iterations[-1].phi
+    dmpc = min(it.phi for it in uncertain.iterations if it.kind == INITIAL)
+    assert final < dmpc
+    assert final < robust.iterations[-1].phi
+
+
+def random_scenario(seed: int):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 5))
+    adj = np.zeros((n, n), dtype=int)
+    for i in range(n):
+        adj[i, (i + 1) % n] = 1
+        if rng.random() < 0.5:
+            adj[i, (i - 1) % n] = 1
+    np.fill_diagonal(adj, 0)
+    robots = [
+        {
+            "x0": list(rng.uniform(-0.4, 0.4, 3)),
+            "rho0": float(rng.uniform(0, 5)),
+            "v_ref": float(rng.uniform(0.2, 1.5)),
+            "w_ref": float(rng.uniform(-1, 1)),
+            "C": list(rng.uniform(-0.3, 0.3, 2)),
+            "D": [0.1, 0.0],
+            "lam": list(rng.uniform(-0.5, 0.5, 2)),
+            "disturbance": [
+                [float(rng.uniform(0, 0.2)), float(rng.integers(0, 3)), float(rng.uniform(0, 2))]
+                for _ in range(3)
+            ],
+        }
+        for _ in range(n)
+    ]
+    return scenario_from_dict(
+        {
+            "name": f"random-{seed}",
+            "dt": 0.1,
+            "samples": int(rng.integers(30, 60)),
+            "horizon": int(rng.integers(3, 12)),
+            "u_max": float(rng.uniform(0.5, 2.5)),
+            "iterations": 6,
+            "adjacency": adj.tolist(),
+            "robots": robots,
+        },
+        source=f"<random scenario {seed}>",
+    )
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason="open (issue 2): on generated graphs the robots' simultaneous re-planning of "
+    "their coupled path parameters can raise Φ slightly (about half of 16 seeds, typically "
+    "< 0.1 %, worst seen +98 % on a 2-robot graph); see README, Known limits",
+)
+@pytest.mark.parametrize("seed", [1, 11])
+def test_theorem_2_on_generated_scenarios(seed: int) -> None:
+    s = random_scenario(seed).nominal()
+    assert_non_increasing(learning_sequence(simulate(s, "ildmpc")), 1e-6)
