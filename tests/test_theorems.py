@@ -3,6 +3,8 @@ it, ILDMPC below DMPC and RMPC — on the paper's two scenarios and an untuned t
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 
@@ -21,7 +23,7 @@ def learning_sequence(result: RunResult) -> list[float]:
 
 
 def assert_non_increasing(phis: list[float], rel: float) -> None:
-    for q, (before, after) in enumerate(zip(phis, phis[1:], strict=False)):
+    for q, (before, after) in enumerate(pairwise(phis)):
         assert after <= before * (1 + rel), f"Φ rose at learning step {q}: {before} → {after}"
 
 
