@@ -102,7 +102,7 @@ class ControllerSettings:
     coupling_weight: float = 1.0  # w_ij of the traditional cost
     input_regularisation: float = 1e-4  # ILDMPC's ε‖U‖², only for a unique solution
     terminal_penalty: float = 1e6  # quadratic penalty on the terminal-constraint slack
-    safe_set_size: int = 2  # stored iterations whose states span the terminal set
+    safe_set_size: int = 1  # stored iterations whose states span the terminal set
     uncertainty_bound: float = 0.5  # |λ_s| ≤ bound, known to the controllers
 
 
