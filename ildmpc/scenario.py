@@ -148,8 +148,17 @@ class Scenario:
 # --------------------------------------------------------------------------- loading
 
 
+def _builtin_root() -> Any:
+    """The bundled scenarios: inside an installed package, or `scenarios/` of a checkout
+    (where `ildmpc` is imported from the source tree and has no `scenarios` subpackage)."""
+    try:
+        return resources.files("ildmpc.scenarios")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[1] / "scenarios"
+
+
 def builtin_scenarios() -> list[str]:
-    root = resources.files("ildmpc.scenarios")
+    root = _builtin_root()
     return sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
 
 
@@ -158,7 +167,7 @@ def resolve_scenario_path(name_or_file: str) -> Path:
     candidate = Path(name_or_file)
     if candidate.suffix == ".toml" or candidate.exists():
         return candidate
-    builtin = resources.files("ildmpc.scenarios").joinpath(f"{name_or_file}.toml")
+    builtin = _builtin_root().joinpath(f"{name_or_file}.toml")
     if builtin.is_file():
         return Path(str(builtin))
     known = ", ".join(builtin_scenarios())

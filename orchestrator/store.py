@@ -340,7 +340,10 @@ class IterationStore:
                 "FROM trajectories WHERE q = ? AND robot = ?",
                 (int(q), int(robot)),
             ).fetchone()
-        if row is None:
+            fleet = self._conn.execute(
+                "SELECT phi FROM iterations WHERE q = ?", (int(q),)
+            ).fetchone()
+        if row is None or fleet is None:
             return None
         arrays, phi, _ = self._decode(row)
         return StoredIteration(
@@ -350,6 +353,7 @@ class IterationStore:
             u=arrays["u"],
             cost_to_go=arrays["cost_to_go"],
             phi=phi,
+            fleet_phi=float(fleet[0]),
         )
 
     @staticmethod
