@@ -1,0 +1,92 @@
+"""The benchmark's machinery on a few samples: it runs, its numbers are finite, and the
+cvxpy peers solve the same problems as our controllers (same first input). No timing is
+asserted: speed figures come from `python -m benchmarks`, not from tests."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# benchmarks/ is not part of the installed package: it runs from the repository root.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.run import main
+from benchmarks.timing import OURS, run_interleaved, summarise
+from benchmarks.workload import Workload, build_workload
+
+HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
+
+
+@pytest.fixture(scope="module")
+def workload() -> Workload:
+    return build_workload("lane-change", 10, learning_iterations=1)
+
+
+def test_workload_records_every_solve_of_a_learning_iteration(workload: Workload) -> None:
+    s = workload.scenario
+    assert len(workload.problems) == s.samples * s.n
+    assert [p.k for p in workload.problems[: s.n]] == [0] * s.n
+    first = workload.problems[0]
+    assert set(first.neighbour_rho) == set(s.neighbours(first.robot))
+    assert workload.q == len(workload.history.iterations) == len(s.controller.input_weights) + 1
+    assert math.isfinite(workload.recorded_phi)
+
+
+def test_our_controllers_produce_finite_times_and_bounded_inputs(workload: Workload) -> None:
+    series = run_interleaved(workload, OURS, max_samples=3)
+    n = workload.scenario.n
+    for name in OURS:
+        s = series[name]
+        assert len(s.wall_ms) == len(s.solve_ms) == 3 * n  # k = 1 … 3, every robot
+        assert len(s.setup_wall_ms) == n  # k = 0, apart
+        assert np.all(np.isfinite(s.solve_ms)) and np.all(np.asarray(s.solve_ms) > 0)
+        assert np.all(np.asarray(s.wall_ms) >= np.asarray(s.solve_ms))
+        u = np.asarray(s.u)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= workload.scenario.u_max)
+    summary = summarise(series)
+    for ratio in summary["ratios"].values():
+        assert all(math.isfinite(v) and v > 0 for v in ratio.values())
+    assert math.isfinite(summary["contenders"]["rmpc"]["solve_ms"]["p99"])
+
+
+@pytest.mark.skipif(not HAS_CVXPY, reason="cvxpy is a benchmark extra (pip install .[bench])")
+def test_cvxpy_peers_give_our_first_input(workload: Workload) -> None:
+    names = ("ildmpc", "rmpc", "cvxpy-clarabel", "cvxpy-rmpc-clarabel")
+    summary = summarise(run_interleaved(workload, names, max_samples=3))
+    for key in ("cvxpy-clarabel vs ildmpc", "cvxpy-rmpc-clarabel vs rmpc"):
+        agreement = summary["agreement"][key]
+        assert agreement["compared"] == 3 * workload.scenario.n, key
+        # Both sides solve to ~1e-6; a different problem would differ by 1e-2 or more.
+        assert agreement["max_abs_du"] < 1e-4, (key, agreement)
+
+
+def test_command_writes_results(tmp_path: Path) -> None:
+    argv = ["--quick", "--parts", "solve", "simulate", "--samples", "2", "--horizons", "10"]
+    argv += ["--simulate-iterations", "1", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    (entry,) = results["solve_times"]
+    assert entry["horizon"] == 10 and entry["problems"] == 2 * 5
+    assert entry["contenders"]["ildmpc"]["solve_ms"]["median"] > 0
+    (run,) = results["simulate"]
+    assert run["runs"][0]["iterations_run"] == 3 and run["wall_s_median"] > 0
+    assert results["machine"]["cpu_count"] >= 1 and results["machine"]["versions"]["numpy"]
+    text = (tmp_path / "results.md").read_text()
+    assert "RMPC / ILDMPC" in text and "lane-change" in text
+
+
+@pytest.mark.parametrize(
+    "argv", [["--horizons", "1"], ["--scenarios", "no-such-scenario"], ["--parts", "nothing"]]
+)
+def test_bad_input_is_one_line_and_status_2(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "benchmarks" in err
