@@ -302,6 +302,7 @@ def encode_memory(stored: StoredIteration) -> bytes:
         u=np.asarray(stored.u, dtype=float).tolist(),
         cost_to_go=np.asarray(stored.cost_to_go, dtype=float).tolist(),
         phi=float(stored.phi),
+        fleet_phi=float(stored.fleet_phi),
     )
     return _pack(body)
 
@@ -486,6 +487,7 @@ def decode_memory(payload: bytes, q: int, limits: Limits) -> StoredIteration:
         u=_matrix(body.get("u"), "u", t, 2),
         cost_to_go=np.array(_floats(body.get("cost_to_go"), "cost_to_go", t + 1)),
         phi=_float(body, "phi"),
+        fleet_phi=_float(body, "fleet_phi"),
     )
 
 

@@ -1,0 +1,337 @@
+"""The robot agent: one robot's controller behind Zenoh.
+
+Robot i's agent subscribes to its own state, to the `control` key and to the plans of
+its neighbours j ∈ N_i only (directly on `robot/<j>/plan`, or through the radio relay on
+`radio/<i>/from/<j>`). At each `control` start it rebuilds its controller with
+`make_controller` from the iteration's spec and its `RobotLearner`, which it fills from
+the orchestrator's `memory/<i>/<q>` queryable. Per sample k it waits for its state and
+its neighbours' sample-(k−1) plans (bounded: on timeout it uses the last plan it has,
+shifted), solves, and publishes its plan and its command. This is exactly the
+information pattern of `ildmpc.simulate`, which a lockstep run therefore reproduces.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from ildmpc.controllers import RobotController, make_controller
+from ildmpc.learning import RobotLearner
+from ildmpc.memory import StoredIteration
+from ildmpc.plans import NeighbourPlan, predict
+from ildmpc.scenario import Scenario
+from ildmpc.wire import (
+    STALE,
+    START,
+    Keys,
+    Limits,
+    Rejected,
+    Rejections,
+    StateMsg,
+    decode_control,
+    decode_memory,
+    decode_plan,
+    decode_state,
+    encode_cmd,
+    encode_plan,
+    newer,
+)
+from orchestrator.zenoh_util import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILURE,
+    EXIT_OK,
+    Deadline,
+    EventQueue,
+    OneLineParser,
+    add_child_scenario_arguments,
+    add_zenoh_arguments,
+    child_scenario,
+    run_main,
+    zenoh_config,
+)
+
+log = logging.getLogger("agent")
+
+_BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class AgentError(RuntimeError):
+    """The agent cannot go on (e.g. its memory cannot be loaded)."""
+
+
+class Agent:
+    """Robot `robot`'s state machine; `handle` takes one event, `step` solves when ready."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot: int,
+        keys: Keys,
+        session: zenoh.Session,
+        *,
+        plan_timeout: float,
+        memory_timeout: float,
+    ) -> None:
+        self.scenario = scenario
+        self.robot = robot
+        self.keys = keys
+        self.session = session
+        self.limits = Limits.of(scenario)
+        self.plan_timeout = plan_timeout
+        self.memory_timeout = memory_timeout
+        self.neighbours = scenario.neighbours(robot)
+        self.initial = {
+            j: NeighbourPlan.initial(scenario.robots[j].rho0, scenario.robots[j].rho_rate)
+            for j in self.neighbours
+        }
+        self.rates = {j: scenario.robots[j].rho_rate for j in self.neighbours}
+        self.learner = RobotLearner(scenario, robot)
+        self.controller: RobotController | None = None
+        self.rejections = Rejections(f"agent {robot + 1}", log)
+        self.cmd_pub = session.declare_publisher(keys.cmd(robot), congestion_control=_BLOCK)
+        self.plan_pub = session.declare_publisher(keys.plan(robot), congestion_control=_BLOCK)
+        self.q = -1  # the iteration being run
+        self.next_k = 0  # the next sample to solve
+        self.state: StateMsg | None = None
+        self.state_seen: tuple[int, int] | None = None
+        # Received plans per neighbour, (q, k) → ρ list, and the newest (q, k) seen.
+        self.buffer: dict[int, dict[tuple[int, int], list[float]]] = {
+            j: {} for j in self.neighbours
+        }
+        self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.neighbours)
+        self.used = dict(self.initial)  # the plan last used per neighbour
+        self.deadline: Deadline | None = None
+        self.done = False
+        self.status = EXIT_OK
+        self.busy_s = 0.0  # wall time in step(), solves included
+        self.solve_s = 0.0
+
+    # ------------------------------------------------------------------ events
+
+    def handle(self, event: tuple) -> None:
+        tag = event[0]
+        if tag == "state":
+            self._on_state(event[1], event[2])
+        elif tag == "plan":
+            self._on_plan(event[1], event[2], event[3])
+        elif tag == "control":
+            self._on_control(event[1], event[2])
+        elif tag == "alive" and not event[2]:
+            log.error("agent %d: the orchestrator is gone; stopping", self.robot + 1)
+            self.done, self.status = True, EXIT_FAILURE
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_state(payload, self.robot, self.limits)
+            if not newer(msg.q, msg.k, self.state_seen) or msg.q < self.q:
+                raise Rejected(STALE, f"state ({msg.q}, {msg.k}) after {self.state_seen}")
+        except Rejected as exc:
+            self.rejections.add(key, exc)
+            return
+        self.state, self.state_seen = msg, (msg.q, msg.k)
+
+    def _on_plan(self, j: int, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_plan(payload, j, self.limits)
+            if not newer(msg.q, msg.k, self.plan_seen[j]) or msg.q < self.q:
+                raise Rejected(STALE, f"plan ({msg.q}, {msg.k}) after {self.plan_seen[j]}")
+        except Rejected as exc:
+            self.rejections.add(key, exc)
+            return
+        self.plan_seen[j] = (msg.q, msg.k)
+        self.buffer[j][(msg.q, msg.k)] = msg.rho
+
+    def _on_control(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_control(payload)
+            if msg.command == START and msg.q <= self.q:
+                raise Rejected(STALE, f"start of iteration {msg.q}, already at {self.q}")
+        except Rejected as exc:
+            self.rejections.add(key, exc)
+            return
+        if msg.command != START:
+            log.info("agent %d: %s (%s)", self.robot + 1, msg.command, msg.reason)
+            self.done = True
+            return
+        spec = msg.spec()
+        if spec.controller == "ildmpc":
+            self._load_memory(spec.q)
+        self.controller = make_controller(self.scenario, self.robot, spec, self.learner)
+        self.controller.reset()
+        self.q, self.next_k, self.deadline = spec.q, 0, None
+        self.used = dict(self.initial)
+        for j in self.neighbours:
+            self.buffer[j] = {qk: rho for qk, rho in self.buffer[j].items() if qk[0] >= spec.q}
+
+    # ------------------------------------------------------------------ memory
+
+    def _load_memory(self, q: int) -> None:
+        """Every iteration before q that the learner does not have yet, from the queryable."""
+        have = {s.q for s in self.learner.stored}
+        for p in range(q):
+            if p not in have:
+                self.learner.remember(self._fetch(p))
+
+    def _fetch(self, q: int) -> StoredIteration:
+        key = self.keys.memory(self.robot, q)
+        for attempt in range(3):
+            for reply in self.session.get(key, timeout=self.memory_timeout):
+                if reply.ok is None:
+                    log.warning(
+                        "agent %d: %s: %s", self.robot + 1, key, reply.err.payload.to_string()
+                    )
+                    continue
+                try:
+                    return decode_memory(reply.ok.payload.to_bytes(), q, self.limits)
+                except Rejected as exc:
+                    self.rejections.add(key, exc)
+            log.warning("agent %d: no memory for iteration %d (try %d)", self.robot + 1, q, attempt)
+        raise AgentError(f"agent {self.robot + 1}: the orchestrator has no memory of iteration {q}")
+
+    # ------------------------------------------------------------------ solving
+
+    def timeout(self) -> float | None:
+        return None if self.deadline is None else self.deadline.left()
+
+    def step(self) -> None:
+        """Solve the current sample if its state and plans are in (or the wait is over)."""
+        s, c = self.state, self.controller
+        if c is None or s is None or s.q != self.q or s.k < self.next_k:
+            return
+        k = s.k
+        if k >= self.limits.samples:
+            return  # the final state of the iteration: nothing to decide
+        missing = 0
+        if k > 0:
+            want = (self.q, k - 1)
+            missing = sum(want not in self.buffer[j] for j in self.neighbours)
+            if missing:
+                if self.deadline is None:
+                    self.deadline = Deadline(self.plan_timeout)
+                    return
+                if not self.deadline.passed():
+                    return
+                log.debug("agent %d: sample %d: %d plans late", self.robot + 1, k, missing)
+            self._take_plans(k)
+        self.deadline = None
+        t0 = time.perf_counter()
+        n_h = c.horizon(k)
+        predictions = {j: predict(self.used[j], k, n_h) for j in self.neighbours}
+        result = c.solve(k, np.array(s.x), s.rho, predictions)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, result.rho_plan, s.x))
+        self.cmd_pub.put(
+            encode_cmd(
+                self.robot,
+                self.q,
+                k,
+                result.u,
+                solve_ms=result.solve_ms,
+                residual=result.terminal_residual,
+                status=result.status,
+                stale=missing,
+                rejected=self.rejections.take(),
+            )
+        )
+        self.next_k = k + 1
+        self.busy_s += time.perf_counter() - t0
+        self.solve_s += result.solve_ms / 1e3
+
+    def _take_plans(self, k: int) -> None:
+        """Per neighbour, the newest plan made before k becomes the one used."""
+        for j in self.neighbours:
+            buf = self.buffer[j]
+            made = [qk for qk in buf if qk[0] == self.q and qk[1] < k]
+            if not made:
+                continue  # nothing new: the last used plan, shifted once more
+            best = max(made)
+            self.used[j] = NeighbourPlan(best[1], np.array(buf[best]), self.rates[j])
+            for qk in made:
+                del buf[qk]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(prog="python -m agents", description="One robot's agent of the fleet.")
+    p.add_argument("--robot", type=int, required=True, metavar="I", help="the robot, 1 … n")
+    add_zenoh_arguments(p)
+    add_child_scenario_arguments(p)
+    p.add_argument(
+        "--plan-timeout",
+        type=float,
+        default=2.0,
+        help="seconds to wait for a neighbour's plan before shifting the last one (default 2)",
+    )
+    p.add_argument("--memory-timeout", type=float, default=5.0, help="seconds per memory query")
+    p.add_argument("--relay", action="store_true", help="take plans from the radio relay")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    return p
+
+
+def serve(args: argparse.Namespace) -> int:
+    scenario = child_scenario(args)
+    if not 1 <= args.robot <= scenario.n:
+        print(
+            f"python -m agents: error: --robot: {args.robot} is not a robot of "
+            f"{scenario.name} (1 … {scenario.n})",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    robot = args.robot - 1
+    keys = Keys(args.run_id or "default")
+    events = EventQueue()
+    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        log.error("agent %d: cannot connect to %s: %s", args.robot, args.connect, exc)
+        return EXIT_FAILURE
+    with session:
+        agent = Agent(
+            scenario,
+            robot,
+            keys,
+            session,
+            plan_timeout=args.plan_timeout,
+            memory_timeout=args.memory_timeout,
+        )
+        subs = [
+            session.declare_subscriber(keys.control, events.sample_handler("control")),
+            session.declare_subscriber(keys.state(robot), events.sample_handler("state")),
+            session.liveliness().declare_subscriber(
+                keys.alive("orchestrator"), events.liveliness_handler(), history=True
+            ),
+        ]
+        for j in agent.neighbours:
+            key = keys.radio(robot, j) if args.relay else keys.plan(j)
+            subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
+        token = session.liveliness().declare_token(keys.alive("agent", robot))
+        try:
+            while not agent.done:
+                event = events.get(agent.timeout())
+                if event is not None:
+                    agent.handle(event)
+                agent.step()
+        except AgentError as exc:
+            log.error("%s", exc)
+            agent.status = EXIT_FAILURE
+        finally:
+            token.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        log.info(
+            "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
+            args.robot,
+            time.process_time(),
+            agent.busy_s,
+            agent.solve_s,
+        )
+    return agent.status
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main("agent", build_parser(), serve, argv)

@@ -1,0 +1,5 @@
+import sys
+
+from plant.emulator import main
+
+sys.exit(main())
