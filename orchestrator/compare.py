@@ -2,12 +2,18 @@
 
 ILDMPC's initial iterations are DMPC runs (one per input weight of the scenario); the DMPC
 column is the best of them, the strongest baseline we have, not the first.
+
+The run directory holds the ILDMPC run (its DMPC initial runs included) as a run of its
+own — `summary.json` and `memory.sqlite` — and the RMPC run beside it in `rmpc/` with the
+same two files; the ILDMPC store's meta names it (`baseline = "rmpc"`), so `report DIR`
+draws ILDMPC against RMPC, and `report DIR/rmpc` reports the RMPC run alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -19,12 +25,22 @@ from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import simulate
 from orchestrator.options import add_scenario_options, default_out, scenario_from_args
-from orchestrator.simulate import summarise, write_summary
+from orchestrator.simulate import (
+    add_report_option,
+    finish,
+    open_memory,
+    run_meta,
+    summarise,
+    write_summary,
+)
+
+BASELINE_DIR = "rmpc"  # the RMPC run's directory inside a compare run's directory
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="ILDMPC vs DMPC vs RMPC on one scenario")
     add_scenario_options(p, controller=False)
+    add_report_option(p)
     p.set_defaults(run=run)
 
 
@@ -43,9 +59,16 @@ def describe(scenario: Scenario, it: Iteration) -> dict[str, Any]:
     }
 
 
-def compare(scenario: Scenario, iterations: int | None) -> tuple[dict[str, Any], list]:
-    learning = simulate(scenario, "ildmpc", iterations)
-    robust = simulate(scenario, "rmpc")
+def compare(
+    scenario: Scenario,
+    iterations: int | None,
+    *,
+    on_ildmpc: Callable[[Iteration], None] | None = None,
+    on_rmpc: Callable[[Iteration], None] | None = None,
+) -> tuple[dict[str, Any], list]:
+    """Both runs; `on_ildmpc` / `on_rmpc` see each iteration as it finishes."""
+    learning = simulate(scenario, "ildmpc", iterations, on_iteration=on_ildmpc)
+    robust = simulate(scenario, "rmpc", on_iteration=on_rmpc)
     initial = [it for it in learning.iterations if it.kind == INITIAL]
     best_dmpc = min(initial, key=lambda it: it.phi)
     result = {
@@ -84,16 +107,33 @@ def table(result: dict[str, Any], n: int) -> Table:
 
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
-    result, runs = compare(scenario, args.iterations)
     out = args.out or default_out("compare", scenario)
+    baseline = out / BASELINE_DIR
+    with (
+        open_memory(
+            out,
+            run_meta(args, scenario, controller="ildmpc", mode="compare", baseline=BASELINE_DIR),
+        ) as learning_store,
+        open_memory(
+            baseline, run_meta(args, scenario, controller="rmpc", mode="compare")
+        ) as rmpc_store,
+    ):
+        result, runs = compare(
+            scenario,
+            args.iterations,
+            on_ildmpc=learning_store.save_iteration,
+            on_rmpc=rmpc_store.save_iteration,
+        )
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(result, indent=2) + "\n")
     write_summary(out, summarise(runs[0], "simulate"))
+    write_summary(baseline, summarise(runs[1], "simulate"))
     console = Console()
     console.print(table(result, scenario.n))
     console.print(
         f"RMPC's median solve time is {result['speedup_rmpc_over_ildmpc_p50']:.1f}× "
         "ILDMPC's (learning iterations)"
     )
-    console.print(f"written: {out / 'compare.json'}")
+    console.print(f"written: {out / 'compare.json'}", soft_wrap=True)
+    finish(console, out, make_report=args.report)
     return 0

@@ -1,24 +1,78 @@
-"""`simulate`: the whole run in one process, no network."""
+"""`simulate`: the whole run in one process, no network.
+
+Writes `DIR/summary.json` and the iteration memory `DIR/memory.sqlite` (each iteration
+stored as it finishes), and prints the command that makes the run's report.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
 from ildmpc.memory import Iteration
+from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult, simulate
 from ildmpc.summary import run_summary
+from orchestrator.cli import BadInput
 from orchestrator.options import add_scenario_options, default_out, scenario_from_args
+from orchestrator.store import FILENAME, IterationStore, scenario_meta
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="the same run in one process, no network")
     add_scenario_options(p)
+    add_report_option(p)
     p.set_defaults(run=run)
+
+
+def add_report_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--report",
+        action="store_true",
+        help="make the report (the paper's figures and report.md) at the end of the run",
+    )
+
+
+def run_meta(
+    args: argparse.Namespace, scenario: Scenario, *, controller: str, mode: str, **extra: Any
+) -> dict[str, Any]:
+    """What the store keeps about a run: enough for `report` to rebuild its scenario."""
+    return {
+        "scenario": scenario.name,
+        **scenario_meta(args.scenario, robots=scenario.n, nominal=bool(args.nominal)),
+        "controller": controller,
+        "mode": mode,
+        "iterations": args.iterations,
+        "samples": scenario.samples,
+        "seed": getattr(args, "seed", None),
+        "impairments": None,
+        **extra,
+    }
+
+
+def open_memory(out: Path, meta: dict[str, Any]) -> IterationStore:
+    """A store for a new run in `out`; refuses a directory that already holds a run."""
+    store = IterationStore(out / FILENAME)
+    if len(store):
+        store.close()
+        raise BadInput(f"{out / FILENAME}: already holds a run; choose another --out")
+    store.set_meta(**meta)
+    return store
+
+
+def finish(console: Console, out: Path, *, make_report: bool) -> None:
+    """Print where the memory is and how to make the report; make it if asked."""
+    console.print(f"memory: {out / FILENAME}", soft_wrap=True)
+    if make_report:
+        from orchestrator.report import make_report as build
+
+        console.print(f"report: {build(out)}", soft_wrap=True)
+    console.print(f"make the report: python -m orchestrator report {out}", soft_wrap=True)
 
 
 def phi_table(iterations: list[Iteration], title: str) -> Table:
@@ -74,10 +128,15 @@ def summarise(result: RunResult, mode: str) -> dict:
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     console = Console()
-    result = simulate(scenario, args.controller, args.iterations)
     out = args.out or default_out("simulate", scenario)
+    meta = run_meta(args, scenario, controller=args.controller, mode="simulate")
+    with open_memory(out, meta) as store:
+        result = simulate(
+            scenario, args.controller, args.iterations, on_iteration=store.save_iteration
+        )
     path = write_summary(out, summarise(result, "simulate"))
     console.print(phi_table(result.iterations, f"{scenario.name}: {args.controller}"))
     console.print(f"wall time {result.wall_s:.2f} s; converged: {result.converged}")
-    console.print(f"summary: {path}")
+    console.print(f"summary: {path}", soft_wrap=True)
+    finish(console, out, make_report=args.report)
     return 0

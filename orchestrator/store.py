@@ -35,7 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from ildmpc.formation import scale_formation
 from ildmpc.memory import FloatArray, Iteration, RobotTrajectory, StoredIteration
+from ildmpc.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario_path
 
 log = logging.getLogger(__name__)
 
@@ -340,12 +342,15 @@ class IterationStore:
                 "FROM trajectories WHERE q = ? AND robot = ?",
                 (int(q), int(robot)),
             ).fetchone()
-            fleet = self._conn.execute(
-                "SELECT phi FROM iterations WHERE q = ?", (int(q),)
-            ).fetchone()
-        if row is None or fleet is None:
+            # Φ^q from the exact per-robot values, summed as Iteration.phi sums them (the
+            # iterations.phi column is only for SQL readers: NULL when not finite).
+            shares = self._conn.execute(
+                "SELECT phi FROM trajectories WHERE q = ? ORDER BY robot", (int(q),)
+            ).fetchall()
+        if row is None:
             return None
         arrays, phi, _ = self._decode(row)
+        fleet_phi = float(np.sum(np.array([unpack(b, "") for (b,) in shares])))
         return StoredIteration(
             q=int(q),
             x=arrays["x"],
@@ -353,7 +358,7 @@ class IterationStore:
             u=arrays["u"],
             cost_to_go=arrays["cost_to_go"],
             phi=phi,
-            fleet_phi=float(fleet[0]),
+            fleet_phi=fleet_phi,
         )
 
     @staticmethod
@@ -372,3 +377,48 @@ class IterationStore:
 def open_run_store(run_dir: Path, *, readonly: bool = False) -> IterationStore:
     """The store of a run directory (`run_dir/memory.sqlite`)."""
     return IterationStore(Path(run_dir) / FILENAME, readonly=readonly)
+
+
+# --------------------------------------------------------------------------- run metadata
+
+
+def scenario_meta(name_or_file: str, *, robots: int, nominal: bool) -> dict[str, Any]:
+    """The meta keys from which `scenario_from_meta` rebuilds a run's scenario.
+
+    `scenario_source` is the scenario file's absolute path, `scenario_arg` what the user
+    gave (a built-in name still resolves when the run directory moves to another machine),
+    `robots` the formation's size (scale_formation when it differs from the file's) and
+    `nominal` whether uncertainty and disturbance were switched off.
+    """
+    source = resolve_scenario_path(name_or_file)
+    return {
+        "scenario_source": str(source.resolve()),
+        "scenario_arg": name_or_file,
+        "robots": int(robots),
+        "nominal": bool(nominal),
+    }
+
+
+def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario:
+    """The scenario a run used, rebuilt from its store's metadata (see `scenario_meta`)."""
+    candidates = [meta.get("scenario_source"), meta.get("scenario_arg")]
+    candidates = [c for c in candidates if isinstance(c, str) and c]
+    if not candidates:
+        raise StoreError(f"{where}: scenario_source: missing (cannot rebuild the scenario)")
+    errors: list[ScenarioError] = []
+    for candidate in candidates:
+        try:
+            scenario = load_scenario(candidate)
+        except ScenarioError as exc:
+            errors.append(exc)
+            continue
+        break
+    else:
+        raise StoreError(f"{where}: scenario_source: {errors[0]}")
+    robots = meta.get("robots", scenario.n)
+    if isinstance(robots, bool) or not isinstance(robots, int):
+        raise StoreError(f"{where}: robots: must be a whole number, got {robots!r}")
+    scenario = scale_formation(scenario, robots)
+    if meta.get("nominal"):
+        scenario = scenario.nominal()
+    return scenario

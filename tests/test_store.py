@@ -123,6 +123,7 @@ def test_stored_iteration_matches_robot_memory(tmp_path: Path) -> None:
             assert got is not None
             assert got.q == want.q == 2
             assert got.phi == want.phi
+            assert got.fleet_phi == want.fleet_phi == it.phi
             for name in ("x", "rho", "u", "cost_to_go"):
                 assert same_bits(getattr(got, name), getattr(want, name)), name
 
@@ -325,3 +326,15 @@ def test_not_a_store(tmp_path: Path) -> None:
         IterationStore(junk)
     with pytest.raises(StoreError, match="no iteration memory"):
         IterationStore(tmp_path / "absent.sqlite", readonly=True)
+
+
+def test_a_diverged_iteration_keeps_its_infinite_phi(tmp_path: Path) -> None:
+    it = make_iteration(0)
+    it.phi_per_robot[1] = np.inf
+    with IterationStore(tmp_path / "m.sqlite") as store:
+        store.save_iteration(it)
+        memory = store.stored_iteration(0, 0)
+        assert (
+            memory is not None and memory.fleet_phi == np.inf and memory.phi == it.phi_per_robot[0]
+        )
+        assert store.iterations()[0].phi == np.inf
