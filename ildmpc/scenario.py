@@ -103,6 +103,7 @@ class ControllerSettings:
     input_regularisation: float = 1e-4  # ILDMPC's ε‖U‖², only for a unique solution
     terminal_penalty: float = 1e6  # quadratic penalty on the terminal-constraint slack
     safe_set_size: int = 1  # stored iterations whose states span the terminal set
+    cooperation_step: float = 0.5  # ILDMPC moves this far from candidate to proposal (≤ ½)
     uncertainty_bound: float = 0.5  # |λ_s| ≤ bound, known to the controllers
 
 
@@ -289,6 +290,7 @@ _CONTROLLER = [
     "input_regularisation",
     "terminal_penalty",
     "safe_set_size",
+    "cooperation_step",
     "uncertainty_bound",
 ]
 
@@ -325,6 +327,9 @@ def _controller(reader: _Reader) -> ControllerSettings:
         ),
         terminal_penalty=reader.number("terminal_penalty", d.terminal_penalty, positive=True),
         safe_set_size=reader.integer("safe_set_size", d.safe_set_size, minimum=1),
+        cooperation_step=reader.number(
+            "cooperation_step", d.cooperation_step, positive=True, maximum=1.0
+        ),
         uncertainty_bound=reader.number(
             "uncertainty_bound", d.uncertainty_bound, minimum=0.0, maximum=0.99
         ),

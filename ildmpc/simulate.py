@@ -1,7 +1,8 @@
 """The whole run in one process: the same controllers, plant and information pattern as
 the networked fleet, without a network.
 
-At sample k every robot sees its own state and exactly its neighbours' sample-(k−1) plans;
+At sample k every robot sees its own state and exactly the sample-(k−1) plans of the robots
+it listens to (before any plan, what each controller's `initial_plan` says);
 the plant then applies every input at once. A lockstep networked run with no impairment
 does the same, so the two must agree to the last bit.
 """
@@ -32,10 +33,6 @@ class RunResult:
     wall_s: float = 0.0
 
 
-def initial_plans(scenario: Scenario) -> list[NeighbourPlan]:
-    return [NeighbourPlan.initial(r.rho0, r.rho_rate) for r in scenario.robots]
-
-
 def run_iteration(
     scenario: Scenario, plant: Plant, controllers: list[RobotController], spec: IterationSpec
 ) -> Iteration:
@@ -46,14 +43,13 @@ def run_iteration(
         c.reset()
     trajectories = [RobotTrajectory.empty(samples) for _ in range(n)]
     x, rho = plant.x.copy(), plant.rho.copy()
-    plans = initial_plans(scenario)
-    neighbours = [scenario.neighbours(i) for i in range(n)]
+    plans = [c.initial_plan() for c in controllers]
     inputs = np.zeros((n, 2))
     for k in range(samples):
         new_plans = []
         for i, controller in enumerate(controllers):
             n_h = controller.horizon(k)
-            predictions = {j: predict(plans[j], k, n_h) for j in neighbours[i]}
+            predictions = {j: predict(plans[j], k, n_h) for j in controller.listens_to}
             result = controller.solve(k, x[i], float(rho[i]), predictions)
             tr = trajectories[i]
             tr.x[k], tr.rho[k], tr.u[k] = x[i], rho[i], result.u

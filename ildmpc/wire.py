@@ -135,6 +135,17 @@ class Keys:
         return i, q
 
 
+def plan_sources(scenario: Scenario, i: int) -> tuple[int, ...]:
+    """The robots whose plans agent i subscribes to: those any controller of robot i may
+    listen to — N_i, and for a cooperative controller (ILDMPC) also {j : i ∈ N_j}."""
+    return tuple(sorted(set(scenario.neighbours(i)) | set(scenario.out_neighbours(i))))
+
+
+def plan_receivers(scenario: Scenario, j: int) -> tuple[int, ...]:
+    """The robots that subscribe to robot j's plans (where the radio relay sends them)."""
+    return tuple(i for i in range(scenario.n) if j in plan_sources(scenario, i))
+
+
 # --------------------------------------------------------------------------- limits
 
 
@@ -190,13 +201,21 @@ class CmdMsg:
 
 @dataclass(frozen=True, slots=True)
 class PlanMsg:
-    """Robot i's plan at sample k: ρ_i(k|k) … ρ_i(k+N|k) and its state now."""
+    """Robot i's plan made at sample k: ρ_i(k|k) … ρ_i(k+N|k) and its state then. An
+    initial plan is what i's controller says before its first solve (what its listeners
+    use at sample 0); it comes before the plan made at k = 0."""
 
     robot: int
     q: int
     k: int
     rho: list[float]
     x: list[float]
+    initial: bool = False
+
+    @property
+    def order(self) -> tuple[int, int]:
+        """(q, s) with s = −1 for an initial plan and k otherwise: later is larger."""
+        return (self.q, -1 if self.initial else self.k)
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,9 +288,15 @@ def encode_cmd(
     return _pack(body)
 
 
-def encode_plan(robot: int, q: int, k: int, rho: FloatArray, x: FloatArray) -> bytes:
+def encode_plan(
+    robot: int, q: int, k: int, rho: FloatArray, x: FloatArray, *, initial: bool = False
+) -> bytes:
     body = _envelope(PLAN, agent_name(robot), q, k)
-    body.update(rho=np.asarray(rho, dtype=float).tolist(), x=[float(v) for v in x])
+    body.update(
+        rho=np.asarray(rho, dtype=float).tolist(),
+        x=[float(v) for v in x],
+        initial=bool(initial),
+    )
     return _pack(body)
 
 
@@ -440,12 +465,16 @@ def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
 def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
     body = _unpack(payload, PLAN, agent_name(robot))
     q, k = _qk(body, limits.samples - 1)
+    initial = body.get("initial")
+    if type(initial) is not bool:
+        raise Rejected(MALFORMED, "initial: not a boolean")
     return PlanMsg(
         robot,
         q,
         k,
         _floats(body.get("rho"), "rho", limits.plan_length(k)),
         _floats(body.get("x"), "x", 3),
+        initial,
     )
 
 

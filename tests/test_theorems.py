@@ -93,13 +93,9 @@ def random_scenario(seed: int):
     )
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open (issue 2): on generated graphs the robots' simultaneous re-planning of "
-    "their coupled path parameters can raise Φ slightly (about half of 16 seeds, typically "
-    "< 0.1 %, worst seen +98 % on a 2-robot graph); see README, Known limits",
-)
-@pytest.mark.parametrize("seed", [1, 11])
+@pytest.mark.parametrize("seed", [1, 5, 11])
 def test_theorem_2_on_generated_scenarios(seed: int) -> None:
-    s = random_scenario(seed).nominal()
+    """Random graphs (some directed), paths, speeds, weights and bounds: Φ never rises."""
+    s = random_scenario(seed)
+    assert_non_increasing(learning_sequence(simulate(s.nominal(), "ildmpc")), 1e-6)
     assert_non_increasing(learning_sequence(simulate(s, "ildmpc")), 1e-6)

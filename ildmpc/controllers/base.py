@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ildmpc.model import INPUT_DIM, LinearModel
+from ildmpc.plans import NeighbourPlan
 from ildmpc.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -61,6 +62,7 @@ class RobotController(ABC):
     neighbours' predicted path parameters."""
 
     name: str = "controller"
+    cooperative: bool = False  # also weigh the coupling terms of the robots that use ours
 
     def __init__(self, scenario: Scenario, robot: int, model: LinearModel) -> None:
         self.scenario = scenario
@@ -68,7 +70,19 @@ class RobotController(ABC):
         self.spec = scenario.robots[robot]
         self.model = model
         self.neighbours = scenario.neighbours(robot)
-        self.rho_ref = np.array([scenario.rho_ref[robot, j] for j in self.neighbours])
+        # The coupling terms (ρ_i − target_j)² this controller weighs: its own, Σ_{j∈N_i}
+        # (ρ_i − ρ_j − ρ_ij^r)², and, for a cooperative controller, those its decisions
+        # cause in the costs of the robots that use its information, (ρ_j − ρ_i − ρ_ji^r)².
+        self.coupling: list[tuple[int, float]] = [
+            (j, float(scenario.rho_ref[robot, j])) for j in self.neighbours
+        ]
+        if self.cooperative:
+            self.coupling += [
+                (j, -float(scenario.rho_ref[j, robot])) for j in scenario.out_neighbours(robot)
+            ]
+        self.n_coupling = len(self.coupling)
+        # The robots whose plans this controller needs: N_i, and out-neighbours if cooperative.
+        self.listens_to = tuple(sorted({j for j, _ in self.coupling}))
         self.u_max = scenario.u_max
         self._problems: dict[int, Any] = {}
         self._last_plan: FloatArray | None = None
@@ -87,14 +101,15 @@ class RobotController(ABC):
     def solve(
         self, k: int, x: FloatArray, rho: float, neighbour_rho: Mapping[int, FloatArray]
     ) -> SolveResult:
-        """Decide U(k). neighbour_rho[j] predicts ρ_j(t) for t = k … k+N (at least)."""
+        """Decide U(k). neighbour_rho[j] predicts ρ_j(t), t = k … k+N (at least), for every
+        j in `listens_to`."""
         n_h = self.horizon(k)
         problem = self._problems.get(n_h)
         if problem is None:
             problem = self._problems[n_h] = self._build(n_h)
-        targets = np.zeros(n_h + 1)  # Σ_j (ρ_j(t) + ρ_ij^r), t = k … k+N
-        for j, ref in zip(self.neighbours, self.rho_ref, strict=True):
-            targets += neighbour_rho[j][: n_h + 1] + ref
+        targets = np.zeros(n_h + 1)  # Σ over coupling terms of (ρ_j(t) + offset), t = k … k+N
+        for j, offset in self.coupling:
+            targets += neighbour_rho[j][: n_h + 1] + offset
         start = time.perf_counter()
         try:
             raw = self._solve(problem, k, n_h, x, rho, targets)
@@ -107,7 +122,7 @@ class RobotController(ABC):
         if usable and not np.all(np.isfinite(u_plan)):
             status, usable = "non-finite solution", False
         if not usable:
-            u_plan = self._fallback_plan(n_h)
+            u_plan = self._fallback_plan(k, n_h)
             self._warn_once(status)
         # The solvers meet the bounds to their tolerance; the plant gets them exactly.
         u_plan = np.clip(u_plan, -self.u_max, self.u_max)
@@ -155,7 +170,12 @@ class RobotController(ABC):
 
     # ------------------------------------------------------------------ helpers
 
-    def _fallback_plan(self, n_h: int) -> FloatArray:
+    def initial_plan(self) -> NeighbourPlan:
+        """What the robots that listen to this one assume before its first plan (k = 0)."""
+        return NeighbourPlan.initial(self.spec.rho0, self.spec.rho_rate)
+
+    def _fallback_plan(self, k: int, n_h: int) -> FloatArray:
+        """The input sequence used when a solve fails: the last plan, shifted."""
         plan = np.zeros((n_h, INPUT_DIM))
         if self._last_plan is not None and len(self._last_plan) > 1:
             tail = self._last_plan[1 : n_h + 1]

@@ -31,7 +31,7 @@ class DMPCController(RobotController):
 
     def _build(self, n_h: int) -> tuple[Prediction, DenseQP]:
         pred = Prediction.build(self.model, n_h)
-        s, w, n_j = self.state_weight, self.coupling_weight, len(self.neighbours)
+        s, w, n_j = self.state_weight, self.coupling_weight, self.n_coupling
         hessian = 2.0 * (
             s * pred.G.T @ pred.G
             + self.input_weight * np.eye(2 * n_h)
@@ -52,7 +52,7 @@ class DMPCController(RobotController):
         pred, qp = problem
         free_x = pred.F @ x
         free_rho = rho + np.arange(1, n_h + 1) * self.model.rho_rate
-        n_j = len(self.neighbours)
+        n_j = self.n_coupling
         q = 2.0 * self.state_weight * pred.G.T @ free_x + 2.0 * self.coupling_weight * (
             pred.L.T @ (n_j * free_rho - targets[1:])
         )

@@ -29,10 +29,11 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
+from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
 from ildmpc.controllers.condensed import DenseQP, Prediction
 from ildmpc.memory import StoredIteration
 from ildmpc.model import LinearModel
+from ildmpc.plans import NeighbourPlan
 from ildmpc.scenario import Scenario
 
 TERMINAL = 4  # [X(k+N); ρ(k+N)]
@@ -40,6 +41,7 @@ TERMINAL = 4  # [X(k+N); ρ(k+N)]
 
 class ILDMPCController(RobotController):
     name = "ildmpc"
+    cooperative = True
 
     def __init__(
         self,
@@ -58,6 +60,7 @@ class ILDMPCController(RobotController):
         self.offsets = offsets  # (T, 3) learned one-step error e(t)
         self.epsilon = settings.input_regularisation
         self.penalty = settings.terminal_penalty
+        self.step = settings.cooperation_step
         # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1).
         points = np.stack([np.column_stack([s.x, s.rho]) for s in self.safe_set])
         self.best_point = points[0]
@@ -67,9 +70,29 @@ class ILDMPCController(RobotController):
     def prediction_offset(self, s: int) -> FloatArray:
         return self.offsets[s]
 
+    def initial_plan(self) -> NeighbourPlan:
+        """Before its first plan, this robot is known to start out on the best iteration."""
+        best = self.safe_set[0]
+        return NeighbourPlan(0, best.rho[: self.scenario.horizon + 1].copy(), self.spec.rho_rate)
+
+    def candidate(self, k: int, n_h: int) -> FloatArray:
+        """Learning MPC's candidate: the last plan shifted, closed with the best stored
+        iteration's input, which carries the state from X*(k+N−1) to X*(k+N)."""
+        best = self.safe_set[0]
+        if k == 0 or self._last_plan is None:
+            return best.u[k : k + n_h].copy()
+        tail = self._last_plan[1:]
+        missing = n_h - len(tail)
+        if missing > 0:
+            tail = np.vstack([tail, best.u[k + n_h - missing : k + n_h]])
+        return tail[:n_h]
+
+    def _fallback_plan(self, k: int, n_h: int) -> FloatArray:
+        return self.candidate(k, n_h)
+
     def _build(self, n_h: int) -> _Horizon:
         pred = Prediction.build(self.model, n_h)
-        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), len(self.neighbours)
+        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), self.n_coupling
         n_z = n_u + n_l + TERMINAL
         stage = slice(0, 3 * (n_h - 1))  # X(1) … X(N−1); ρ(1) … ρ(N−1) likewise
         g1, l1 = pred.G[stage], pred.L[: n_h - 1]
@@ -110,6 +133,8 @@ class ILDMPCController(RobotController):
         steps = np.arange(1, n_h + 1)
         return _Horizon(
             qp=DenseQP(p, a, lower, upper, polish=True),
+            p=p,
+            gt=gt,
             q_x=2.0 * g1.T @ pred.F[stage],
             q_e=2.0 * g1.T @ pred.E[stage],
             q_rho=2.0 * l1.T,
@@ -130,7 +155,7 @@ class ILDMPCController(RobotController):
         targets: FloatArray,
     ) -> RawSolution:
         h = problem
-        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), len(self.neighbours)
+        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), self.n_coupling
         end = k + n_h
         e = self.offsets[k:end].ravel()
         free_rho = rho + h.rho_steps
@@ -142,15 +167,33 @@ class ILDMPCController(RobotController):
         ct[3] += free_rho[-1]
         h.qp.lower[h.first :] = -ct
         h.qp.upper[h.first :] = -ct
+        delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
         if n_l > 1:
-            delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
             z, status = h.qp.solve(
                 q, l=h.qp.lower, u=h.qp.upper, Ax=delta.ravel(), Ax_idx=h.delta_idx
             )
         else:  # a one-iteration safe set: Δ = 0 for ever, only vectors change
             z, status = h.qp.solve(q, l=h.qp.lower, u=h.qp.upper)
-        slack = z[n_u + n_l :]
-        return RawSolution(z[:n_u].reshape(n_h, 2), status, float(np.max(np.abs(slack))))
+        if not status.startswith(SOLVED):
+            return RawSolution(np.zeros((n_h, 2)), status)
+        # Cooperative step: move only part of the way from the candidate to the proposal.
+        # Every coupling term involves two robots; with steps w_i + w_j ≤ 1 the fleet's
+        # cost of the combined plans cannot exceed that of the candidates (convexity), and a
+        # proposal that is no better than the candidate (solver tolerance) is not taken.
+        cand = np.zeros_like(z)
+        cand[:n_u] = self.candidate(k, n_h).ravel()
+        cand[n_u] = 1.0
+        cand[n_u + n_l :] = h.gt @ cand[:n_u] + ct
+        if _cost(h.p, q, z) > _cost(h.p, q, cand):
+            z = cand
+        z = cand + self.step * (z - cand)
+        u = z[:n_u]
+        slack = h.gt @ u + delta @ z[n_u : n_u + n_l] + ct
+        return RawSolution(u.reshape(n_h, 2), status, float(np.max(np.abs(slack))))
+
+
+def _cost(p: FloatArray, q: FloatArray, z: FloatArray) -> float:
+    return float(0.5 * z @ p @ z + q @ z)
 
 
 @dataclass(frozen=True)
@@ -158,6 +201,8 @@ class _Horizon:
     """One horizon length's QP and the matrices that turn a sample into its vectors."""
 
     qp: DenseQP
+    p: FloatArray  # the dense P, to price a candidate against the solver's proposal
+    gt: FloatArray  # [X(k+N); ρ(k+N)] from the inputs
     q_x: FloatArray  # q of the inputs from X(k)
     q_e: FloatArray  # … from the learned offsets e(k … k+N−1)
     q_rho: FloatArray  # … from the coupling residual

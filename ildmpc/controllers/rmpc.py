@@ -57,7 +57,7 @@ class RMPCController(RobotController):
         for t in range(n_h):
             for s in range(t + 1):
                 lc[t, 2 * s : 2 * s + 2] = self.model.C
-        w, n_j = self.coupling_weight, len(self.neighbours)
+        w, n_j = self.coupling_weight, self.n_coupling
         p = np.zeros((n_z, n_z))
         p[:n_u, :n_u] = 2.0 * (self.input_weight * np.eye(n_u) + w * n_j * lc.T @ lc)
         fs, gs, blocks, b_parts = [], [], [], []
@@ -106,7 +106,7 @@ class RMPCController(RobotController):
     ) -> RawSolution:
         n_u = 2 * n_h
         steps = np.arange(1, n_h + 1)
-        n_j = len(self.neighbours)
+        n_j = self.n_coupling
         offset = n_j * (rho + steps * self.model.rho_rate) - targets[1:]
         problem.q[:n_u] = 2.0 * self.coupling_weight * problem.lc.T @ offset
         cone_rows = 3 * n_h + 2
