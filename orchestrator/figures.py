@@ -193,7 +193,8 @@ def iteration_legend(data: RunData, colour: str | None = None) -> list[Line2D]:
                 label=f"learning q={data.learning[0].q}…{data.learning[-2].q} (lighter = earlier)",
             )
         )
-    handles.append(Line2D([], [], color=full, lw=2.2, label=f"last: {label(data.final)}"))
+    which = "last" if len(data.iterations) > 1 else "the run"
+    handles.append(Line2D([], [], color=full, lw=2.2, label=f"{which}: {label(data.final)}"))
     return handles
 
 
@@ -254,8 +255,9 @@ def state_error(data: RunData, path: Path) -> Path:
     else:
         fig.legend(handles=handles, loc="outside lower center", ncols=2, frameon=False)
     fig.suptitle(
-        r"State error $\|X_i(k)\| = \|(x_i, y_i, \theta_i)\|$ of each robot over the iterations"
-        f" — {data.scenario.name}"
+        r"State error $\|X_i(k)\| = \|(x_i, y_i, \theta_i)\|$ of each robot"
+        + (" over the iterations" if len(data.iterations) > 1 else "")
+        + f" — {data.scenario.name}"
     )
     return save(fig, path)
 
