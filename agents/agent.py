@@ -41,6 +41,7 @@ from ildmpc.wire import (
     encode_cmd,
     encode_plan,
     newer,
+    plan_sources,
 )
 from orchestrator.zenoh_util import (
     EXIT_BAD_INPUT,
@@ -85,14 +86,15 @@ class Agent:
         self.limits = Limits.of(scenario)
         self.plan_timeout = plan_timeout
         self.memory_timeout = memory_timeout
-        self.neighbours = scenario.neighbours(robot)
-        self.initial = {
+        self.sources = plan_sources(scenario, robot)  # every robot whose plans we take
+        self.defaults = {
             j: NeighbourPlan.initial(scenario.robots[j].rho0, scenario.robots[j].rho_rate)
-            for j in self.neighbours
+            for j in self.sources
         }
-        self.rates = {j: scenario.robots[j].rho_rate for j in self.neighbours}
+        self.rates = {j: scenario.robots[j].rho_rate for j in self.sources}
         self.learner = RobotLearner(scenario, robot)
         self.controller: RobotController | None = None
+        self.listens_to: tuple[int, ...] = ()
         self.rejections = Rejections(f"agent {robot + 1}", log)
         self.cmd_pub = session.declare_publisher(keys.cmd(robot), congestion_control=_BLOCK)
         self.plan_pub = session.declare_publisher(keys.plan(robot), congestion_control=_BLOCK)
@@ -100,12 +102,11 @@ class Agent:
         self.next_k = 0  # the next sample to solve
         self.state: StateMsg | None = None
         self.state_seen: tuple[int, int] | None = None
-        # Received plans per neighbour, (q, k) → ρ list, and the newest (q, k) seen.
-        self.buffer: dict[int, dict[tuple[int, int], list[float]]] = {
-            j: {} for j in self.neighbours
-        }
-        self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.neighbours)
-        self.used = dict(self.initial)  # the plan last used per neighbour
+        # Plans received per source robot by their order (q, s) (s = −1: initial plan),
+        # and the newest order seen; older arrivals are stale.
+        self.buffer: dict[int, dict[tuple[int, int], NeighbourPlan]] = {j: {} for j in self.sources}
+        self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.sources)
+        self.used: dict[int, NeighbourPlan] = dict(self.defaults)  # the plan last used
         self.deadline: Deadline | None = None
         self.done = False
         self.status = EXIT_OK
@@ -139,13 +140,14 @@ class Agent:
     def _on_plan(self, j: int, key: str, payload: bytes) -> None:
         try:
             msg = decode_plan(payload, j, self.limits)
-            if not newer(msg.q, msg.k, self.plan_seen[j]) or msg.q < self.q:
-                raise Rejected(STALE, f"plan ({msg.q}, {msg.k}) after {self.plan_seen[j]}")
+            order = msg.order
+            if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
+                raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.plan_seen[j] = (msg.q, msg.k)
-        self.buffer[j][(msg.q, msg.k)] = msg.rho
+        self.plan_seen[j] = order
+        self.buffer[j][order] = NeighbourPlan(msg.k, np.array(msg.rho), self.rates[j])
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -162,12 +164,23 @@ class Agent:
         spec = msg.spec()
         if spec.controller == "ildmpc":
             self._load_memory(spec.q)
-        self.controller = make_controller(self.scenario, self.robot, spec, self.learner)
-        self.controller.reset()
+        controller = make_controller(self.scenario, self.robot, spec, self.learner)
+        unknown = set(controller.listens_to) - set(self.sources)
+        if unknown:
+            raise AgentError(
+                f"agent {self.robot + 1}: the {spec.controller} controller needs the plans of "
+                f"robots {sorted(j + 1 for j in unknown)}, which this agent does not receive"
+            )
+        controller.reset()
+        self.controller, self.listens_to = controller, tuple(controller.listens_to)
         self.q, self.next_k, self.deadline = spec.q, 0, None
-        self.used = dict(self.initial)
-        for j in self.neighbours:
-            self.buffer[j] = {qk: rho for qk, rho in self.buffer[j].items() if qk[0] >= spec.q}
+        self.used = dict(self.defaults)
+        for j in self.sources:
+            self.buffer[j] = {o: p for o, p in self.buffer[j].items() if o[0] >= spec.q}
+        # What the robots that listen to this one use at sample 0.
+        first = controller.initial_plan()
+        x0 = self.scenario.robots[self.robot].x0
+        self.plan_pub.put(encode_plan(self.robot, spec.q, first.k, first.rho, x0, initial=True))
 
     # ------------------------------------------------------------------ memory
 
@@ -207,22 +220,21 @@ class Agent:
         k = s.k
         if k >= self.limits.samples:
             return  # the final state of the iteration: nothing to decide
-        missing = 0
-        if k > 0:
-            want = (self.q, k - 1)
-            missing = sum(want not in self.buffer[j] for j in self.neighbours)
-            if missing:
-                if self.deadline is None:
-                    self.deadline = Deadline(self.plan_timeout)
-                    return
-                if not self.deadline.passed():
-                    return
-                log.debug("agent %d: sample %d: %d plans late", self.robot + 1, k, missing)
-            self._take_plans(k)
+        # The plans made at k − 1 (at k = 0: the initial plans, s = −1).
+        want = (self.q, k - 1)
+        missing = sum(want not in self.buffer[j] for j in self.listens_to)
+        if missing:
+            if self.deadline is None:
+                self.deadline = Deadline(self.plan_timeout)
+                return
+            if not self.deadline.passed():
+                return
+            log.debug("agent %d: sample %d: %d plans late", self.robot + 1, k, missing)
         self.deadline = None
         t0 = time.perf_counter()
+        self._take_plans(k)
         n_h = c.horizon(k)
-        predictions = {j: predict(self.used[j], k, n_h) for j in self.neighbours}
+        predictions = {j: predict(self.used[j], k, n_h) for j in self.listens_to}
         result = c.solve(k, np.array(s.x), s.rho, predictions)
         self.plan_pub.put(encode_plan(self.robot, self.q, k, result.rho_plan, s.x))
         self.cmd_pub.put(
@@ -243,16 +255,15 @@ class Agent:
         self.solve_s += result.solve_ms / 1e3
 
     def _take_plans(self, k: int) -> None:
-        """Per neighbour, the newest plan made before k becomes the one used."""
-        for j in self.neighbours:
+        """Per source robot, the newest plan made before k becomes the one used (a robot
+        whose plan is late keeps its last one, which `predict` shifts once more)."""
+        for j in self.sources:
             buf = self.buffer[j]
-            made = [qk for qk in buf if qk[0] == self.q and qk[1] < k]
-            if not made:
-                continue  # nothing new: the last used plan, shifted once more
-            best = max(made)
-            self.used[j] = NeighbourPlan(best[1], np.array(buf[best]), self.rates[j])
-            for qk in made:
-                del buf[qk]
+            made = [o for o in buf if o[0] == self.q and o[1] < k]
+            if made:
+                self.used[j] = buf[max(made)]
+                for o in made:
+                    del buf[o]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -306,7 +317,7 @@ def serve(args: argparse.Namespace) -> int:
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
-        for j in agent.neighbours:
+        for j in agent.sources:
             key = keys.radio(robot, j) if args.relay else keys.plan(j)
             subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
         token = session.liveliness().declare_token(keys.alive("agent", robot))

@@ -468,11 +468,15 @@ def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
     initial = body.get("initial")
     if type(initial) is not bool:
         raise Rejected(MALFORMED, "initial: not a boolean")
+    rho = body.get("rho")
+    length = limits.plan_length(k)
+    if initial and type(rho) is list and 1 <= len(rho) <= length:
+        length = len(rho)  # an initial plan may be shorter: predict extends it at its rate
     return PlanMsg(
         robot,
         q,
         k,
-        _floats(body.get("rho"), "rho", limits.plan_length(k)),
+        _floats(rho, "rho", length),
         _floats(body.get("x"), "x", 3),
         initial,
     )

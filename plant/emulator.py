@@ -34,6 +34,7 @@ from ildmpc.wire import (
     decode_control,
     decode_plan,
     encode_state,
+    plan_receivers,
 )
 from orchestrator.zenoh_util import (
     EXIT_FAILURE,
@@ -85,10 +86,10 @@ class PlantEmulator:
             radio_pubs = {
                 (i, j): session.declare_publisher(keys.radio(i, j), congestion_control=_BLOCK)
                 for j in range(self.n)
-                for i in scenario.out_neighbours(j)
+                for i in plan_receivers(scenario, j)
             }
             self.relay = RadioRelay(
-                [scenario.out_neighbours(j) for j in range(self.n)],
+                [plan_receivers(scenario, j) for j in range(self.n)],
                 lambda to, sender, payload: radio_pubs[(to, sender)].put(payload),
             )
         self.q = -1  # the iteration being run (or last run)

@@ -32,19 +32,17 @@ Publish = Callable[[int, int, bytes], None]  # (receiver, sender, payload)
 
 
 class RadioRelay:
-    """Forwards each plan of robot j to every out-neighbour i of j over link (j → i)."""
+    """Forwards each plan of robot j to every robot i that listens to j, over link (j → i)."""
 
     def __init__(
         self,
-        out_neighbours: list[tuple[int, ...]],
+        receivers: list[tuple[int, ...]],
         publish: Publish,
         link: Callable[[int, int], Link] = lambda sender, to: PerfectLink(),
     ) -> None:
-        self._out = out_neighbours
+        self._out = receivers
         self._publish = publish
-        self._links = {
-            (j, i): link(j, i) for j, receivers in enumerate(out_neighbours) for i in receivers
-        }
+        self._links = {(j, i): link(j, i) for j, to in enumerate(receivers) for i in to}
         self._pending: list[tuple[float, int, int, int, bytes]] = []
         self._seq = itertools.count()
         self.forwarded = 0
