@@ -102,3 +102,26 @@ def test_the_pure_core_imports_no_network_ui_or_storage() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == "[]"
+
+
+def test_dense_qp_fast_path_agrees_with_the_osqp_wrapper() -> None:
+    import scipy.sparse as sp
+
+    from ildmpc.controllers.condensed import DenseQP
+
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(6, 6))
+    p = m @ m.T + np.eye(6)
+    a = sp.csc_matrix(np.vstack([np.eye(6), np.ones((1, 6))]))
+    lower = np.concatenate([np.full(6, -0.3), [1.0]])
+    upper = np.concatenate([np.full(6, np.inf), [1.0]])
+    qp = DenseQP(p, a, lower, upper)
+    for _ in range(3):
+        q = rng.normal(size=6)
+        qp.lower[:6] = -rng.uniform(0.1, 0.5, size=6)
+        z, status = qp.solve(q, lower=qp.lower, upper=qp.upper)
+        assert status == "solved"
+        # The wrapper solves again from the same warm start: the same point to tolerance.
+        reference = qp.solver.solve(raise_error=False)
+        np.testing.assert_allclose(z, reference.x, atol=1e-4)
+        assert np.all(z >= qp.lower[:6] - 1e-5) and abs(z.sum() - 1.0) < 1e-5

@@ -28,6 +28,7 @@ OSQP_SETTINGS = {
     "eps_abs": 1e-6,
     "eps_rel": 1e-6,
     "max_iter": 10000,
+    "check_termination": 5,  # these small problems converge in a few dozen iterations
     "polishing": False,
     "warm_starting": True,
 }
@@ -60,7 +61,14 @@ class Prediction:
 
 
 class DenseQP:
-    """min ½ zᵀPz + qᵀz s.t. l ≤ Az ≤ u, P dense, set up once and updated per sample."""
+    """min ½ zᵀPz + qᵀz s.t. l ≤ Az ≤ u, P dense, set up once and updated per sample.
+
+    The per-sample calls go to OSQP's extension object (`OSQP._solver`) rather than the
+    Python wrapper: the wrapper's `solve` builds a namespace of every info field and its
+    `update` looks constants up through importlib on every call, together about 20 µs
+    against 5 µs of solving here. The extension's methods are the ones the wrapper itself
+    calls (osqp 1.x); `tests/test_controllers.py` checks the two paths agree.
+    """
 
     def __init__(
         self,
@@ -72,24 +80,38 @@ class DenseQP:
         polish: bool = False,
     ) -> None:
         self.n = len(p)
-        self.lower, self.upper = lower.copy(), upper.copy()
+        # OSQP's infinity, as the wrapper would substitute: the hot path bypasses it.
+        infinity = osqp.constant("OSQP_INFTY")
+        self.lower = np.maximum(lower, -infinity)
+        self.upper = np.minimum(upper, infinity)
         self.solver = osqp.OSQP()
         # Polishing refines the point on its active set; OSQP 1.x prints a line to stdout
-        # whenever it finds none, so only problems with equality rows ask for it.
+        # whenever it finds none, so it stays off unless a problem asks for it.
         self.solver.setup(
             sp.triu(sp.csc_matrix(p), format="csc"),
             np.zeros(self.n),
             a,
-            lower,
-            upper,
+            self.lower,
+            self.upper,
             **{**OSQP_SETTINGS, "polishing": polish},
         )
+        self._ext = self.solver._solver
 
-    def solve(self, q: FloatArray, **updates: object) -> tuple[FloatArray, str]:
-        """Solve with a new q (and, if given, new l, u, Ax/Ax_idx)."""
-        self.solver.update(q=q, **updates)
-        result = self.solver.solve(raise_error=False)
-        status = str(result.info.status)
+    def solve(
+        self,
+        q: FloatArray,
+        *,
+        lower: FloatArray | None = None,
+        upper: FloatArray | None = None,
+        a_values: FloatArray | None = None,
+        a_index: NDArray[np.int64] | None = None,
+    ) -> tuple[FloatArray, str]:
+        """Solve with a new q (and, if given, new bounds and matrix entries of A)."""
+        self._ext.update_data_vec(q=q, l=lower, u=upper)
+        if a_values is not None:
+            self._ext.update_data_mat(P_x=None, P_i=None, A_x=a_values, A_i=a_index)
+        self._ext.solve()
+        status = str(self._ext.info.status)
         if status.startswith(SOLVED):  # "solved inaccurate" is still a usable point
-            return result.x, status
+            return self._ext.solution.x, status
         return np.full(self.n, np.nan), status

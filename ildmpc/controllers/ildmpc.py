@@ -132,7 +132,7 @@ class ILDMPCController(RobotController):
         # Everything the per-sample vectors need, folded into as few products as possible.
         steps = np.arange(1, n_h + 1)
         return _Horizon(
-            qp=DenseQP(p, a, lower, upper, polish=True),
+            qp=DenseQP(p, a, lower, upper),
             p=p,
             gt=gt,
             q_x=2.0 * g1.T @ pred.F[stage],
@@ -170,10 +170,14 @@ class ILDMPCController(RobotController):
         delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
         if n_l > 1:
             z, status = h.qp.solve(
-                q, l=h.qp.lower, u=h.qp.upper, Ax=delta.ravel(), Ax_idx=h.delta_idx
+                q,
+                lower=h.qp.lower,
+                upper=h.qp.upper,
+                a_values=delta.ravel(),
+                a_index=h.delta_idx,
             )
         else:  # a one-iteration safe set: Δ = 0 for ever, only vectors change
-            z, status = h.qp.solve(q, l=h.qp.lower, u=h.qp.upper)
+            z, status = h.qp.solve(q, lower=h.qp.lower, upper=h.qp.upper)
         if not status.startswith(SOLVED):
             return RawSolution(np.zeros((n_h, 2)), status)
         # Cooperative step: move only part of the way from the candidate to the proposal.
