@@ -34,27 +34,29 @@ def iteration_performance(scenario: Scenario, x: FloatArray, rho: FloatArray) ->
 
 
 def overshoot(x: FloatArray) -> float:
-    """Largest excursion of an error component past zero, relative to where it started.
+    """Largest excursion of an error component past zero, relative to ‖X(0)‖∞.
 
-    x has shape (K, 3); components that start at zero are measured against the largest
-    initial component, so a robot that starts on its path still reports what it did.
+    x has shape (K, 3). A component that starts positive overshoots when it goes negative
+    (and the other way round); one that starts at zero overshoots by any excursion. The
+    scale is the largest initial component, so a component that starts tiny does not turn
+    a small wobble into a huge percentage.
     """
     start = x[0]
-    scale = np.where(np.abs(start) > 1e-9, np.abs(start), max(np.max(np.abs(start)), 1e-9))
-    sign = np.where(np.abs(start) > 1e-9, np.sign(start), 0.0)
+    scale = max(float(np.max(np.abs(start))), 1e-12)
+    sign = np.sign(start)
     past_zero = np.where(sign[None, :] != 0, -sign[None, :] * x, np.abs(x))
-    return float(np.max(np.clip(past_zero, 0.0, None) / scale[None, :]))
+    return float(np.max(np.clip(past_zero, 0.0, None)) / scale)
 
 
-def settling_time(x: FloatArray, dt: float, band: float = 0.05) -> float:
-    """First time after which ‖X(k)‖∞ stays within `band` of ‖X(0)‖∞ (in seconds).
+def settling_time(x: FloatArray, dt: float, band: float = 0.1) -> float:
+    """First time after which ‖X(k)‖∞ stays within `band`·‖X(0)‖∞, in seconds.
 
-    Returns the iteration's length when the error never settles.
+    The disturbance never vanishes (its c/1000 term persists), so the band is 10 % by
+    default; an error that never settles reports the iteration's length.
     """
     norms = np.max(np.abs(x), axis=-1)
-    limit = band * max(float(norms[0]), 1e-9)
+    limit = band * max(float(norms[0]), 1e-12)
     outside = np.flatnonzero(norms > limit)
     if outside.size == 0:
         return 0.0
-    last = int(outside[-1])
-    return float((last + 1) * dt) if last + 1 < len(norms) else float(len(norms) * dt)
+    return float(min(int(outside[-1]) + 1, len(norms) - 1) * dt)

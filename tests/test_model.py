@@ -67,3 +67,17 @@ def test_plant_applies_the_true_model_and_the_disturbance() -> None:
 def test_circles_advance_half_an_arc_at_the_nominal_rate() -> None:
     s = load_scenario("concentric-circles")
     assert s.samples * s.robots[0].rho_rate == pytest.approx(np.pi)
+
+
+def test_overshoot_and_settling_time_on_a_known_response() -> None:
+    from ildmpc.metrics import overshoot, settling_time
+
+    t = np.arange(101) * 0.1
+    x = np.column_stack([np.exp(-t) * np.cos(2 * t), 0.5 * np.exp(-t), np.zeros_like(t)])
+    # x goes below zero first at t = π/4 … 3π/4; its minimum there is e^{-t} cos 2t.
+    expected = -np.min(np.exp(-t) * np.cos(2 * t))
+    assert overshoot(x) == pytest.approx(expected, rel=1e-12)
+    settle = settling_time(x, 0.1)
+    norms = np.max(np.abs(x), axis=1)
+    assert np.all(norms[int(round(settle / 0.1)) :] <= 0.1 * norms[0])
+    assert norms[int(round(settle / 0.1)) - 1] > 0.1 * norms[0]
