@@ -371,19 +371,21 @@ def _int(body: dict[str, Any], name: str, low: int, high: int) -> int:
     return value
 
 
-def _float(body: dict[str, Any], name: str) -> float:
+def _float(body: dict[str, Any], name: str, *, cost: bool = False) -> float:
+    """A finite number (an int is taken as a float); `cost`: +inf allowed too."""
     value = body.get(name)
     kind = type(value)
     if kind is not float:
         if kind is not int:
             raise Rejected(MALFORMED, f"{name}: not a number")
         value = float(value)
-    if not math.isfinite(value):
+    if not math.isfinite(value) and not (cost and value == math.inf):
         raise Rejected(NON_FINITE, f"{name} = {value}")
     return value
 
 
-def _floats(value: Any, name: str, length: int) -> list[float]:
+def _floats(value: Any, name: str, length: int, *, cost: bool = False) -> list[float]:
+    """A list of `length` finite numbers; `cost`: +inf allowed too (a diverged iteration)."""
     if type(value) is not list:
         raise Rejected(MALFORMED, f"{name}: not an array")
     if len(value) != length:
@@ -397,7 +399,7 @@ def _floats(value: Any, name: str, length: int) -> list[float]:
             if out is value:
                 out = list(value)
             out[idx] = v = float(v)
-        if not math.isfinite(v):
+        if not math.isfinite(v) and not (cost and v == math.inf):
             raise Rejected(NON_FINITE, f"{name}[{idx}] = {v}")
     return out
 
@@ -518,9 +520,9 @@ def decode_memory(payload: bytes, q: int, limits: Limits) -> StoredIteration:
         x=_matrix(body.get("x"), "x", t + 1, 3),
         rho=np.array(_floats(body.get("rho"), "rho", t + 1)),
         u=_matrix(body.get("u"), "u", t, 2),
-        cost_to_go=np.array(_floats(body.get("cost_to_go"), "cost_to_go", t + 1)),
-        phi=_float(body, "phi"),
-        fleet_phi=_float(body, "fleet_phi"),
+        cost_to_go=np.array(_floats(body.get("cost_to_go"), "cost_to_go", t + 1, cost=True)),
+        phi=_float(body, "phi", cost=True),
+        fleet_phi=_float(body, "fleet_phi", cost=True),
     )
 
 

@@ -1,0 +1,450 @@
+"""The wire format (docs/protocol.md): exact round trips, every rejection rule, and a
+validator that nothing — random bytes or well-formed nonsense — gets past with anything
+but `Rejected`."""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import subprocess
+import sys
+from dataclasses import replace
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ildmpc import wire
+from ildmpc.controllers import make_controller
+from ildmpc.iteration import IterationSpec
+from ildmpc.learning import RobotLearner
+from ildmpc.memory import INITIAL, LEARNING, StoredIteration
+from ildmpc.scenario import load_scenario
+from ildmpc.simulate import simulate
+from ildmpc.wire import (
+    MALFORMED,
+    MISADDRESSED,
+    NON_FINITE,
+    RANGE,
+    SHAPE,
+    VERSION,
+    Keys,
+    Limits,
+    Rejected,
+    Rejections,
+)
+
+LIMITS = Limits(robots=5, samples=20, horizon=10, u_max=2.0)
+AWKWARD = [0.1, -0.0, 5e-324, 1.7976931348623157e308, -1 / 3, 2.0**-1074 * 3]
+
+
+def bits(values: list[float] | np.ndarray) -> list[bytes]:
+    return [struct.pack("<d", float(v)) for v in np.ravel(values)]
+
+
+def pack(body: dict) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def unpack(payload: bytes) -> dict:
+    return msgpack.unpackb(payload, raw=False)
+
+
+def good_state(**changes: object) -> dict:
+    body = {
+        "v": 1,
+        "type": "state",
+        "sender": "plant",
+        "q": 3,
+        "k": 7,
+        "x": [0.1, -0.2, 0.3],
+        "rho": 12.5,
+        "u": [0.0, 1.0],
+        "held": False,
+        "rejected": 0,
+    }
+    body.update(changes)
+    return body
+
+
+def good_cmd(**changes: object) -> dict:
+    body = unpack(
+        wire.encode_cmd(1, 3, 7, np.array([0.5, -0.5]), solve_ms=0.2, residual=0.0, status="solved")
+    )
+    body.update(changes)
+    return body
+
+
+def good_plan(**changes: object) -> dict:
+    body = unpack(wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3)))
+    body.update(changes)
+    return body
+
+
+def stored(t: int = LIMITS.samples) -> StoredIteration:
+    rng = np.random.default_rng(4)
+    return StoredIteration(
+        q=2,
+        x=rng.normal(size=(t + 1, 3)),
+        rho=np.cumsum(rng.uniform(size=t + 1)),
+        u=rng.normal(size=(t, 2)),
+        cost_to_go=np.linspace(9.0, 0.0, t + 1),
+        phi=9.0,
+        fleet_phi=41.5,
+    )
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+def test_state_round_trip_is_bit_exact() -> None:
+    x = np.array(AWKWARD[:3])
+    payload = wire.encode_state(2, 4, 19, x, AWKWARD[3], np.array(AWKWARD[4:6]), held=True)
+    msg = wire.decode_state(payload, 2, LIMITS)
+    assert (msg.robot, msg.q, msg.k, msg.held, msg.rejected) == (2, 4, 19, True, 0)
+    assert bits(msg.x) == bits(x)
+    assert bits([msg.rho]) == bits([AWKWARD[3]])
+    assert bits(msg.u) == bits(AWKWARD[4:6])
+
+
+def test_cmd_round_trip() -> None:
+    payload = wire.encode_cmd(
+        4,
+        1,
+        19,
+        np.array([2.0, -2.0]),
+        solve_ms=0.25,
+        residual=1e-12,
+        status="solved inaccurate",
+        stale=2,
+        rejected=9,
+    )
+    msg = wire.decode_cmd(payload, 4, LIMITS)
+    assert msg.u == [2.0, -2.0]
+    assert (msg.solve_ms, msg.residual, msg.status, msg.stale, msg.rejected) == (
+        0.25,
+        1e-12,
+        "solved inaccurate",
+        2,
+        9,
+    )
+    assert unpack(payload)["sender"] == "agent/5"
+
+
+def test_plan_round_trip_and_length_follows_the_horizon() -> None:
+    for k in (0, 9, 10, 15, 19):
+        length = min(LIMITS.horizon, LIMITS.samples - k) + 1
+        rho = np.linspace(1.0, 2.0, length) + 1e-17
+        msg = wire.decode_plan(wire.encode_plan(0, 1, k, rho, np.ones(3)), 0, LIMITS)
+        assert bits(msg.rho) == bits(rho)
+        assert not msg.initial and msg.order == (1, k)
+    with pytest.raises(Rejected) as exc:
+        wire.decode_plan(wire.encode_plan(0, 1, 15, np.zeros(11), np.ones(3)), 0, LIMITS)
+    assert exc.value.reason == SHAPE
+
+
+def test_initial_plan_may_be_short_and_comes_first() -> None:
+    msg = wire.decode_plan(
+        wire.encode_plan(3, 2, 0, np.array([15.0]), np.zeros(3), initial=True), 3, LIMITS
+    )
+    assert msg.initial and msg.rho == [15.0]
+    assert msg.order == (2, -1) < (2, 0)
+    with pytest.raises(Rejected) as exc:
+        wire.decode_plan(
+            wire.encode_plan(3, 2, 0, np.zeros(12), np.zeros(3), initial=True), 3, LIMITS
+        )
+    assert exc.value.reason == SHAPE
+
+
+def test_control_round_trips() -> None:
+    spec = IterationSpec(3, INITIAL, "dmpc", {"input_weight": 0.05})
+    msg = wire.decode_control(wire.encode_control(3, wire.START, spec=spec))
+    assert msg.spec() == spec
+    learning = IterationSpec(4, LEARNING, "ildmpc", {})
+    assert wire.decode_control(wire.encode_control(4, wire.START, spec=learning)).spec() == learning
+    stop = wire.decode_control(wire.encode_control(12, wire.STOP, reason="done"))
+    assert (stop.command, stop.q, stop.reason) == (wire.STOP, 12, "done")
+    assert wire.decode_control(wire.encode_control(0, wire.ABORT)).command == wire.ABORT
+    with pytest.raises(ValueError):
+        wire.encode_control(1, wire.START)
+
+
+def test_memory_round_trip_is_bit_exact() -> None:
+    s = stored()
+    got = wire.decode_memory(wire.encode_memory(s), 2, LIMITS)
+    for name in ("x", "rho", "u", "cost_to_go"):
+        assert getattr(got, name).shape == getattr(s, name).shape
+        assert bits(getattr(got, name)) == bits(getattr(s, name))
+    assert (got.q, got.phi, got.fleet_phi) == (2, 9.0, 41.5)
+
+
+def test_memory_of_a_diverged_iteration_keeps_its_infinite_cost() -> None:
+    s = replace(stored(), phi=math.inf, fleet_phi=math.inf)
+    assert wire.decode_memory(wire.encode_memory(s), 2, LIMITS).phi == math.inf
+    body = unpack(wire.encode_memory(s))
+    body["phi"] = math.nan
+    with pytest.raises(Rejected) as exc:
+        wire.decode_memory(pack(body), 2, LIMITS)
+    assert exc.value.reason == NON_FINITE
+
+
+def test_memory_reply_for_another_iteration_is_misaddressed() -> None:
+    with pytest.raises(Rejected) as exc:
+        wire.decode_memory(wire.encode_memory(stored()), 3, LIMITS)
+    assert exc.value.reason == MISADDRESSED
+
+
+def test_integers_are_taken_as_floats_and_unknown_fields_are_ignored() -> None:
+    msg = wire.decode_state(pack(good_state(x=[1, 0, -2], rho=3, extra={"a": 1})), 0, LIMITS)
+    assert msg.x == [1.0, 0.0, -2.0] and all(type(v) is float for v in msg.x)
+    assert type(msg.rho) is float
+
+
+# --------------------------------------------------------------------------- rejections
+
+
+def reason(payload: bytes, decode=lambda p: wire.decode_state(p, 0, LIMITS)) -> str:
+    with pytest.raises(Rejected) as exc:
+        decode(payload)
+    return exc.value.reason
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected"),
+    [
+        (b"", MALFORMED),
+        (b"\xc1", MALFORMED),  # a byte msgpack never uses
+        (b"\x93\x01\x02\x03", MALFORMED),  # an array, not a map
+        (pack(good_state()) + b"\x00", MALFORMED),  # trailing bytes
+        (b"\x00" * (wire.MAX_PAYLOAD + 1), MALFORMED),
+        (pack(good_state(v=2)), VERSION),
+        (pack(good_state(v="1")), MALFORMED),
+        (pack(good_state(v=True)), MALFORMED),
+        (pack({k: v for k, v in good_state().items() if k != "rho"}), MALFORMED),
+        (pack(good_state(type="cmd")), MISADDRESSED),
+        (pack(good_state(sender="agent/1")), MISADDRESSED),
+        (pack(good_state(x=[0.0, 0.0])), SHAPE),
+        (pack(good_state(x="0,0,0")), MALFORMED),
+        (pack(good_state(x=[0.0, True, 0.0])), MALFORMED),
+        (pack(good_state(x=[0.0, math.nan, 0.0])), NON_FINITE),
+        (pack(good_state(rho=math.inf)), NON_FINITE),
+        (pack(good_state(u=[-math.inf, 0.0])), NON_FINITE),
+        (pack(good_state(k=21)), RANGE),
+        (pack(good_state(q=-1)), RANGE),
+        (pack(good_state(k=1.0)), MALFORMED),
+        (pack(good_state(held=1)), MALFORMED),
+        (pack(good_state(rejected=-3)), RANGE),
+        (pack(good_state(mac="abc")), MALFORMED),
+    ],
+)
+def test_state_rejections(payload: bytes, expected: str) -> None:
+    assert reason(payload) == expected
+
+
+def test_a_mac_field_is_accepted_and_ignored_in_version_1() -> None:
+    assert wire.decode_state(pack(good_state(mac=b"\x00" * 32)), 0, LIMITS).k == 7
+
+
+def test_cmd_rejections() -> None:
+    def dec(p: bytes) -> object:
+        return wire.decode_cmd(p, 1, LIMITS)
+
+    assert wire.decode_cmd(pack(good_cmd()), 1, LIMITS).u == [0.5, -0.5]
+    assert reason(pack(good_cmd()), lambda p: wire.decode_cmd(p, 2, LIMITS)) == MISADDRESSED
+    assert reason(pack(good_cmd(u=[2.5, 0.0])), dec) == RANGE
+    assert reason(pack(good_cmd(k=20)), dec) == RANGE  # no decision at k = T
+    assert reason(pack(good_cmd(solve_ms=-1.0)), dec) == RANGE
+    assert reason(pack(good_cmd(residual=math.nan)), dec) == NON_FINITE
+    assert reason(pack(good_cmd(status="x" * 201)), dec) == MALFORMED
+    assert reason(pack(good_cmd(stale=6)), dec) == RANGE
+
+
+def test_plan_rejections() -> None:
+    def dec(p: bytes) -> object:
+        return wire.decode_plan(p, 1, LIMITS)
+
+    assert reason(pack(good_plan(sender="agent/3")), dec) == MISADDRESSED
+    assert reason(pack(good_plan(rho=[0.0] * 10 + [math.inf])), dec) == NON_FINITE
+    assert reason(pack(good_plan(initial="yes")), dec) == MALFORMED
+    assert reason(pack(good_plan(type="state")), dec) == MISADDRESSED
+
+
+def test_control_rejections() -> None:
+    start = unpack(
+        wire.encode_control(1, wire.START, spec=IterationSpec(1, INITIAL, "dmpc", {"w": 1.0}))
+    )
+    for change, expected in [
+        ({"sender": "agent/1"}, MISADDRESSED),
+        ({"command": "reboot"}, MALFORMED),
+        ({"kind": "other"}, MALFORMED),
+        ({"controller": "pid"}, MALFORMED),
+        ({"params": [1.0]}, MALFORMED),
+        ({"params": {"w": math.nan}}, NON_FINITE),
+        ({"k": 1}, RANGE),
+    ]:
+        assert reason(pack({**start, **change}), wire.decode_control) == expected, change
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def test_keys_and_their_robots() -> None:
+    keys = Keys("run-7")
+    assert keys.state(0) == "ildmpc/run-7/robot/1/state"
+    assert keys.radio(2, 4) == "ildmpc/run-7/radio/3/from/5"
+    assert keys.memory(1, 6) == "ildmpc/run-7/memory/2/6"
+    assert keys.alive("agent", 4) == "ildmpc/run-7/alive/agent/5"
+    assert keys.alive("plant") == "ildmpc/run-7/alive/plant/0"
+    assert keys.robot_of(keys.cmd(4), 5) == 4
+    assert keys.memory_of(keys.memory(1, 6), 5) == (1, 6)
+    for bad in ("ildmpc/run-7/robot/6/cmd", "ildmpc/run-7/robot/0/cmd", "ildmpc/run-7/robot/x/cmd"):
+        with pytest.raises(Rejected) as exc:
+            keys.robot_of(bad, 5)
+        assert exc.value.reason == MISADDRESSED
+    for bad_id in ("", "a/b", "*", "$x", "x" * 65):
+        with pytest.raises(ValueError):
+            Keys(bad_id)
+
+
+def test_plan_sources_cover_every_controller_and_match_the_relay() -> None:
+    scenario = load_scenario("lane-change")
+    short = replace(scenario, samples=12)
+    memory = simulate(short, "dmpc").iterations[0]
+    for i in range(scenario.n):
+        sources = wire.plan_sources(scenario, i)
+        assert set(scenario.neighbours(i)) <= set(sources)
+        for j in range(scenario.n):
+            assert (j in sources) == (i in wire.plan_receivers(scenario, j))
+        learner = RobotLearner(short, i)
+        learner.remember(memory.robot_memory(i))
+        for spec in (
+            IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5}),
+            IterationSpec(0, INITIAL, "rmpc", {"input_weight": 0.5}),
+            IterationSpec(1, LEARNING, "ildmpc"),
+        ):
+            controller = make_controller(short, i, spec, learner)
+            assert set(controller.listens_to) <= set(sources), (i, spec.controller)
+
+
+def test_rejections_count_every_one_and_log_once_per_key_and_reason(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    counter = Rejections("agent 1", logging.getLogger("test.wire"))
+    with caplog.at_level(logging.WARNING, logger="test.wire"):
+        for _ in range(5):
+            counter.add("k/a", Rejected(SHAPE, "x"))
+        counter.add("k/a", Rejected(NON_FINITE, "y"))
+        counter.add("k/b", Rejected(SHAPE, "z"))
+    assert counter.total == 7
+    assert counter.by_reason == {SHAPE: 6, NON_FINITE: 1}
+    assert len(caplog.records) == 3
+    assert counter.take() == 7 and counter.take() == 0
+
+
+def test_newer() -> None:
+    assert wire.newer(0, 0, None)
+    assert wire.newer(1, 0, (0, 199))
+    assert not wire.newer(1, 5, (1, 5))
+    assert not wire.newer(0, 9, (1, 0))
+
+
+def test_the_wire_format_never_imports_zenoh() -> None:
+    code = "import sys, ildmpc.wire; sys.exit('zenoh' in sys.modules or 'sqlite3' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# --------------------------------------------------------------------------- property tests
+
+DECODERS = [
+    lambda p: wire.decode_state(p, 0, LIMITS),
+    lambda p: wire.decode_cmd(p, 1, LIMITS),
+    lambda p: wire.decode_plan(p, 1, LIMITS),
+    wire.decode_control,
+    lambda p: wire.decode_memory(p, 2, LIMITS),
+]
+
+leaves = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**63), max_value=2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
+    st.binary(max_size=20),
+)
+nested = st.recursive(
+    leaves,
+    lambda inner: (
+        st.lists(inner, max_size=12) | st.dictionaries(st.text(max_size=8), inner, max_size=6)
+    ),
+    max_leaves=30,
+)
+# Arrays of exactly the lengths the messages use, so that element checks are reached too.
+arrays = st.sampled_from([2, 3, 11, 20, 21]).flatmap(
+    lambda n: st.lists(st.one_of(st.floats(), leaves), min_size=n, max_size=n)
+)
+matrices = st.sampled_from([(20, 2), (21, 3)]).flatmap(
+    lambda shape: st.lists(
+        st.one_of(arrays, st.lists(st.floats(), min_size=shape[1], max_size=shape[1])),
+        min_size=shape[0],
+        max_size=shape[0],
+    )
+)
+values = st.one_of(nested, arrays, matrices)
+
+
+def check(decode, payload: bytes) -> None:
+    """Decoding either raises Rejected or returns a message whose numbers are finite."""
+    try:
+        msg = decode(payload)
+    except Rejected as exc:
+        assert exc.reason in wire.REASONS
+        return
+    for name in ("x", "u", "rho"):
+        if hasattr(msg, name):
+            assert np.all(np.isfinite(np.asarray(getattr(msg, name), dtype=float)))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(payload=st.binary(max_size=300))
+def test_random_bytes_never_get_past_the_validator(payload: bytes) -> None:
+    for decode in DECODERS:
+        check(decode, payload)
+
+
+TEMPLATES = [
+    (0, good_state()),
+    (1, good_cmd()),
+    (2, good_plan()),
+    (3, unpack(wire.encode_control(1, wire.START, spec=IterationSpec(1, LEARNING, "ildmpc")))),
+    (4, unpack(wire.encode_memory(stored()))),
+]
+FIELDS = [(t, name) for t, (_, body) in enumerate(TEMPLATES) for name in [*body, "mac"]]
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), which=st.sampled_from(FIELDS), how=st.sampled_from(["set", "drop", "poke"]))
+def test_well_formed_nonsense_never_gets_past_the_validator(
+    data: st.DataObject, which: tuple[int, str], how: str
+) -> None:
+    """One field of a valid message replaced, removed, or (in an array) one element of it
+    replaced by anything msgpack can carry."""
+    t, field = which
+    index, template = TEMPLATES[t]
+    body = {k: (list(v) if isinstance(v, list) else v) for k, v in template.items()}
+    if how == "drop":
+        body.pop(field, None)
+    elif how == "poke" and isinstance(body.get(field), list) and body[field]:
+        array = body[field]
+        i = data.draw(st.integers(0, len(array) - 1))
+        if isinstance(array[i], list):
+            row = list(array[i])
+            row[data.draw(st.integers(0, len(row) - 1))] = data.draw(leaves)
+            array[i] = row
+        else:
+            array[i] = data.draw(leaves)
+    else:
+        body[field] = data.draw(values)
+    check(DECODERS[index], pack(body))
