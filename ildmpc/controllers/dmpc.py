@@ -17,8 +17,8 @@ from ildmpc.model import LinearModel
 from ildmpc.scenario import Scenario
 
 
-class DMPCController(RobotController):
-    name = "dmpc"
+class TraditionalCostController(RobotController):
+    """A controller with the traditional cost's weights S = s·I, Q = q·I and w_ij = w."""
 
     def __init__(
         self, scenario: Scenario, robot: int, model: LinearModel, *, input_weight: float
@@ -28,6 +28,10 @@ class DMPCController(RobotController):
         self.state_weight = settings.state_weight
         self.input_weight = input_weight
         self.coupling_weight = settings.coupling_weight
+
+
+class DMPCController(TraditionalCostController):
+    name = "dmpc"
 
     def _build(self, n_h: int) -> tuple[Prediction, DenseQP]:
         pred = Prediction.build(self.model, n_h)

@@ -14,10 +14,10 @@ from __future__ import annotations
 import clarabel
 import numpy as np
 import scipy.sparse as sp
-from numpy.typing import NDArray
 
-from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
+from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution
 from ildmpc.controllers.condensed import Prediction
+from ildmpc.controllers.dmpc import TraditionalCostController
 from ildmpc.model import LinearModel, vertex_models
 from ildmpc.scenario import Scenario
 
@@ -35,20 +35,17 @@ class _Problem:
         self.solver, self.f, self.g, self.lc, self.q, self.b = solver, f, g, lc, q, b
 
 
-class RMPCController(RobotController):
+class RMPCController(TraditionalCostController):
     name = "rmpc"
 
     def __init__(
         self, scenario: Scenario, robot: int, model: LinearModel, *, input_weight: float
     ) -> None:
-        super().__init__(scenario, robot, model)
-        settings = scenario.controller
-        self.vertices = vertex_models(self.spec, scenario.dt, settings.uncertainty_bound)
-        self.state_weight = settings.state_weight
-        self.input_weight = input_weight
-        self.coupling_weight = settings.coupling_weight
+        super().__init__(scenario, robot, model, input_weight=input_weight)
+        bound = scenario.controller.uncertainty_bound
+        self.vertices = vertex_models(self.spec, scenario.dt, bound)
         self.last_gamma = float("nan")
-        self.last_vertex_costs = np.zeros(len(self.vertices))
+        self._last: tuple[_Problem, FloatArray, FloatArray] | None = None
 
     def _build(self, n_h: int) -> _Problem:
         n_u = 2 * n_h
@@ -121,12 +118,17 @@ class RMPCController(RobotController):
         z = np.asarray(solution.x)
         u = z[:n_u]
         self.last_gamma = float(z[-1])
-        self.last_vertex_costs = self.vertex_costs(problem, x, u)
+        self._last = (problem, x.copy(), u.copy())
         word = SOLVED if status == "Solved" else f"{SOLVED} inaccurate"
         return RawSolution(u.reshape(n_h, 2), word, cost=float(solution.obj_val))
 
-    def vertex_costs(self, problem: _Problem, x: FloatArray, u: NDArray[np.float64]) -> FloatArray:
-        """Σ_t S ‖X_v(t)‖² of a plan under each vertex model (the epigraph's left sides)."""
+    @property
+    def last_vertex_costs(self) -> FloatArray:
+        """Σ_t S ‖X_v(t)‖² of the last plan under each vertex model (the epigraph's left
+        sides), computed on demand so that checking it costs the timed solve nothing."""
+        if self._last is None:
+            return np.full(len(self.vertices), np.nan)
+        problem, x, u = self._last
         return np.array(
             [
                 float(np.sum((f @ x + g @ u) ** 2)) / 4.0
