@@ -291,17 +291,29 @@ class Fleet:
         if tag == "query":
             self._answer(event[1])
         elif tag == "exit":
-            name, code = event[1], event[2]
-            for c in self.children:
-                if c.name == name:
-                    c.returncode = code
-            raise FleetFailure(f"{name} exited with status {code} during {self._phase}")
+            self._died(event[1], event[2])
         elif tag == "alive" and not event[2]:
-            name = next((c.name for c in self.children if c.token == event[1]), None)
-            if name is not None:
-                raise FleetFailure(f"{name} lost its liveliness during {self._phase}")
+            child = next((c for c in self.children if c.token == event[1]), None)
+            if child is not None:
+                # Its exit status, if it has one, says more than the token's loss.
+                with suppress(subprocess.TimeoutExpired):
+                    self._died(child.name, child.proc.wait(timeout=1.0))
+                raise FleetFailure(
+                    f"{child.name} lost its liveliness during {self._phase} (hung or cut off)"
+                )
         elif tag in ("state", "cmd"):
             self.rejections.add(event[1], Rejected(STALE, f"a {tag} between iterations"))
+
+    def _died(self, name: str, code: int) -> None:
+        for c in self.children:
+            if c.name == name:
+                c.returncode = code
+        how = (
+            f"was killed by {signal.Signals(-code).name}"
+            if code < 0 and -code in signal.valid_signals()
+            else f"exited with status {code}"
+        )
+        raise FleetFailure(f"{name} {how} during {self._phase}")
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)

@@ -124,13 +124,11 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     scenario = config.scenario
     out = args.out or default_out("launch", scenario)
-    console = Console(stderr=False)
+    console = Console(soft_wrap=True, highlight=False)
     install_signal_handlers()
 
     def ready(endpoint: str) -> None:
-        console.print(
-            f"router: {endpoint} (run id {config.run_id})", soft_wrap=True, highlight=False
-        )
+        console.print(f"router: {endpoint} (run id {config.run_id})")
 
     def progress(it: Iteration) -> None:
         console.print(f"  iteration {it.q} ({it.kind}, {it.controller}): Φ = {it.phi:.6f}")

@@ -1,0 +1,128 @@
+"""Helpers for the tests that start the fleet as real processes on loopback.
+
+Every process a test starts gets its own process group (`start_new_session`); the
+orchestrator's children stay in that group, and die with their parent in any case (they
+ask the kernel for SIGKILL when it goes: `prctl(PR_SET_PDEATHSIG)`). `running()` kills
+the whole group when the test leaves it, passed or failed, and waits for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from ildmpc.scenario import Scenario, load_scenario
+from orchestrator.zenoh_util import free_endpoint
+
+REPO = Path(__file__).resolve().parents[1]
+# Generous waits for a machine shared by several engineers: they bound a broken test's
+# run time, they are never what a test asserts.
+PATIENT = ["--plan-timeout", "30", "--cmd-timeout", "30", "--stall-timeout", "60"]
+
+
+def launch_argv(out: Path, *args: str, endpoint: str | None = None, run_id: str = "t") -> list[str]:
+    endpoint = endpoint or free_endpoint()
+    return [
+        sys.executable,
+        "-m",
+        "orchestrator",
+        "launch",
+        "--out",
+        str(out),
+        "--listen",
+        endpoint,
+        "--run-id",
+        run_id,
+        "--no-dashboard",
+        *args,
+    ]
+
+
+@contextlib.contextmanager
+def running(argv: Sequence[str], **popen: Any) -> Iterator[subprocess.Popen]:
+    """A process in its own process group, killed with the group when the block ends."""
+    proc = subprocess.Popen(
+        list(argv),
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **popen,
+    )
+    try:
+        yield proc
+    finally:
+        kill_group(proc.pid)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.communicate(timeout=10)
+
+
+def kill_group(pgid: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pgid, signal.SIGKILL)
+
+
+def group_members(pgid: int) -> list[int]:
+    """Live (non-zombie) processes of process group `pgid`."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        state, pgrp = fields[0], int(fields[2])
+        if pgrp == pgid and state not in ("Z", "X"):
+            members.append(int(entry.name))
+    return members
+
+
+def children_of(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the live children of `pid`."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+            found.append((int(entry.name), cmdline))
+    return found
+
+
+def short_scenario(name: str, samples: int) -> Scenario:
+    """The scenario `launch --scenario name --samples T` runs."""
+    return dataclasses.replace(load_scenario(name), samples=samples)
+
+
+def summary(out: Path) -> dict[str, Any]:
+    return json.loads((out / "summary.json").read_text())
+
+
+def relative_difference(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(a), abs(b), 1e-300)
+
+
+def alive(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] not in "ZX"
