@@ -1,26 +1,30 @@
 """The peers: our controllers' problems as a researcher would first write them, in cvxpy.
 
-ILDMPC (`CvxpyILDMPC`): the problem of `ildmpc/controllers/ildmpc.py` (its docstring) in
-the plain sparse form with every variable kept — X, ρ, U, μ, s — and the sample's data as
+ILDMPC (`CvxpyILDMPC`): the QP of `ildmpc/controllers/ildmpc.py` (its docstring) in the
+plain sparse form with every variable kept — X, ρ, U, μ, s — and the sample's data as
 cvxpy Parameters, so that cvxpy compiles the problem once (DPP) and a sample only refills
 the parameters:
 
-    min  Σ_{t=1}^{N−1} ‖X(t)‖² + Σ_j (ρ(t) − ρ_j(t) − ρ_ij^r)²
+    min  Σ_{t=1}^{N−1} ‖X(t)‖² + Σ_m (ρ(t) − ρ_{j_m}(t) − offset_m)²
          + Σ_l μ_l Q^l(k+N) + W ‖s‖² + ε ‖U‖² + ε ‖μ‖²
     s.t. X(0) = X(k), ρ(0) = ρ(k)
          X(t+1) = Â X(t) + B̂ U(t) + e(k+t),  ρ(t+1) = ρ(t) + C U(t) + rate
          |U| ≤ u_max,  μ ≥ 0,  Σ μ = 1
          [X(N); ρ(N)] − Σ_l μ_l [X^l(k+N); ρ^l(k+N)] = s
 
-(ε‖μ‖² is not in that docstring but is in the controller's P; it is kept here so that the
-two are the same problem.) Â, B̂, e, the safe set and its cost-to-go come from the same
-`RobotLearner.learn()` that `make_controller` calls. Solved with OSQP through cvxpy (our
-controller's tolerances, warm-started) and with Clarabel through cvxpy (its defaults).
+The coupling terms m are the robot's own, (ρ_i − ρ_j − ρ_ij^r)² for j ∈ N_i, and — ILDMPC
+being cooperative (README, learning design) — those it causes for the robots that use its
+information, (ρ_j − ρ_i − ρ_ji^r)². ε‖μ‖² is not in that docstring but is in the
+controller's P. Â, B̂, e, the safe set and its cost-to-go come from the same
+`RobotLearner.learn()` that `make_controller` calls. The decision is then the controller's:
+from Learning MPC's candidate move `cooperation_step` of the way to the QP's solution, not
+at all if the solution costs more. Solved with OSQP through cvxpy (our controller's
+tolerances, polishing, warm start) and with Clarabel through cvxpy (its defaults).
 
 RMPC (`CvxpyRMPC`), a check on the baseline: the min-max problem of
 `ildmpc/controllers/rmpc.py` in the sparse form, one state trajectory per vertex,
 
-    min  γ + q Σ_t ‖U(t)‖² + w Σ_{t=1}^{N} Σ_j (ρ(t) − ρ_j(t) − ρ_ij^r)²
+    min  γ + q Σ_t ‖U(t)‖² + w Σ_{t=1}^{N} Σ_{j∈N_i} (ρ(t) − ρ_j(t) − ρ_ij^r)²
     s.t. s Σ_{t=1}^{N} ‖X_v(t)‖² ≤ γ,  X_v(t+1) = A_v X_v(t) + B_v U(t),  X_v(0) = X(k)
          ρ as above, |U| ≤ u_max
 
@@ -33,9 +37,10 @@ cvxpy is a benchmark-only extra: import this module only when it is installed.
 from __future__ import annotations
 
 import time
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cvxpy as cp
@@ -43,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
+from ildmpc.controllers import ILDMPCController
 from ildmpc.learning import RobotLearner
 from ildmpc.scenario import RobotSpec, Scenario
 
@@ -71,16 +77,21 @@ class _Compiled:
     problem: cp.Problem
     u: cp.Variable
     params: dict[str, cp.Parameter]
+    variables: dict[str, cp.Variable] = field(default_factory=dict)
 
 
 class _CvxpyController(ABC):
-    """What both peers share: one compiled problem per horizon length, timing, status."""
+    """What both peers share: one compiled problem per horizon length, timing, status.
 
-    def __init__(self, scenario: Scenario, robot: int, name: str) -> None:
+    `coupling` lists the terms (ρ(t) − ρ_j(t) − offset)² the robot weighs, as (j, offset).
+    """
+
+    def __init__(
+        self, scenario: Scenario, robot: int, name: str, coupling: list[tuple[int, float]]
+    ) -> None:
         self.scenario, self.robot, self.name = scenario, robot, name
         _, self.solver, self.options = PEERS[name]
-        self.neighbours = scenario.neighbours(robot)
-        self.refs = np.array([scenario.rho_ref[robot, j] for j in self.neighbours])
+        self.coupling = coupling
         self._compiled: dict[int, _Compiled] = {}
         self.compile_ms: dict[int, float] = {}
 
@@ -97,7 +108,7 @@ class _CvxpyController(ABC):
             c = self._build(n_h)
             if not c.problem.is_dpp():
                 raise RuntimeError(f"{self.name}: not DPP, it would recompile every sample")
-            zeros = {j: np.zeros(n_h + 1) for j in self.neighbours}
+            zeros = {j: np.zeros(n_h + 1) for j, _ in self.coupling}
             self._fill(c, 0, n_h, np.zeros(3), 0.0, zeros)
             c.problem.get_problem_data(self.solver)  # canonicalise now, not in the first solve
             self.compile_ms[n_h] = (time.perf_counter() - start) * 1e3
@@ -111,7 +122,9 @@ class _CvxpyController(ABC):
         c = self.prepare(n_h)
         self._fill(c, k, n_h, x, rho, neighbour_rho)
         try:
-            c.problem.solve(solver=self.solver, **self.options)
+            with warnings.catch_warnings():  # "may be inaccurate": the status says so
+                warnings.simplefilter("ignore", UserWarning)
+                c.problem.solve(solver=self.solver, **self.options)
             status = str(c.problem.status)
         except cp.error.SolverError as exc:
             status = f"error: {exc}"
@@ -120,17 +133,24 @@ class _CvxpyController(ABC):
         if stats is not None and stats.solve_time is not None:
             solve_ms = float(stats.solve_time) * 1e3
         ok = status in _USABLE and c.u.value is not None
-        u = np.asarray(c.u.value[0], dtype=float) if ok else np.full(2, np.nan)
+        plan = self._decide(c, k, n_h, x, rho, ok)
+        u = plan[0].copy() if plan is not None else np.full(2, np.nan)
         return PeerResult(u=u, status=status, solve_ms=solve_ms, success=ok)
 
-    def _neighbour_matrix(self, n_h: int, neighbour_rho: Mapping[int, FloatArray]) -> FloatArray:
-        return np.stack([np.asarray(neighbour_rho[j])[: n_h + 1] for j in self.neighbours])
+    def _decide(
+        self, c: _Compiled, k: int, n_h: int, x: FloatArray, rho: float, ok: bool
+    ) -> FloatArray | None:
+        """The input plan to apply: the solver's (None when it failed)."""
+        return np.asarray(c.u.value, dtype=float) if ok else None
 
-    def _coupling(self, rho: cp.Variable, nbr: cp.Parameter, first: int, stop: int) -> Any:
-        """Σ_j Σ_{t=first}^{stop−1} (ρ(t) − ρ_j(t) − ρ_ij^r)²."""
+    def _neighbour_matrix(self, n_h: int, neighbour_rho: Mapping[int, FloatArray]) -> FloatArray:
+        return np.stack([np.asarray(neighbour_rho[j])[: n_h + 1] for j, _ in self.coupling])
+
+    def _coupling_cost(self, rho: cp.Variable, nbr: cp.Parameter, first: int, stop: int) -> Any:
+        """Σ_m Σ_{t=first}^{stop−1} (ρ(t) − ρ_{j_m}(t) − offset_m)²."""
         return sum(
-            cp.sum_squares(rho[first:stop] - nbr[j, first:stop] - self.refs[j])
-            for j in range(len(self.neighbours))
+            cp.sum_squares(rho[first:stop] - nbr[m, first:stop] - offset)
+            for m, (_, offset) in enumerate(self.coupling)
         )
 
     @abstractmethod
@@ -148,27 +168,51 @@ class _CvxpyController(ABC):
     ) -> None: ...
 
 
+def own_coupling(scenario: Scenario, robot: int) -> list[tuple[int, float]]:
+    """Σ_{j∈N_i} (ρ_i − ρ_j − ρ_ij^r)²: the paper's coupling terms of robot i."""
+    return [(j, float(scenario.rho_ref[robot, j])) for j in scenario.neighbours(robot)]
+
+
+def cooperative_coupling(scenario: Scenario, robot: int) -> list[tuple[int, float]]:
+    """Robot i's own terms and those its decisions cause in the costs of the robots that
+    use its information, (ρ_j − ρ_i − ρ_ji^r)² = (ρ_i − ρ_j + ρ_ji^r)² (README, design)."""
+    return own_coupling(scenario, robot) + [
+        (j, -float(scenario.rho_ref[j, robot])) for j in scenario.out_neighbours(robot)
+    ]
+
+
 class CvxpyILDMPC(_CvxpyController):
-    """Robot `robot`'s ILDMPC problem, from the learner's model, offsets and safe set."""
+    """Robot `robot`'s ILDMPC decision: the QP, then the cooperative step (README, design):
+    from Learning MPC's candidate (the last plan shifted, closed with the best stored
+    iteration's input) move `cooperation_step` of the way to the QP's solution, and not at
+    all if that solution costs more than the candidate."""
 
     def __init__(self, scenario: Scenario, robot: int, learner: RobotLearner, name: str) -> None:
-        super().__init__(scenario, robot, name)
+        cooperative = bool(getattr(ILDMPCController, "cooperative", False))
+        coupling = (cooperative_coupling if cooperative else own_coupling)(scenario, robot)
+        super().__init__(scenario, robot, name, coupling)
+        self.step = float(scenario.controller.cooperation_step) if cooperative else 1.0
         model, safe_set, offsets = learner.learn()
         self.a, self.b = np.asarray(model.A), np.asarray(model.B)
         self.c, self.rate = np.asarray(model.C, dtype=float), float(model.rho_rate)
         self.offsets = np.asarray(offsets, dtype=float)
+        self.best_u = np.asarray(safe_set[0].u, dtype=float)
         # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1).
         self.points = np.stack([np.column_stack([s.x, s.rho]) for s in safe_set])
         self.costs = np.stack([s.cost_to_go for s in safe_set])
+        self._last_plan: FloatArray | None = None
+
+    def reset(self) -> None:
+        self._last_plan = None
 
     def _build(self, n_h: int) -> _Compiled:
         settings = self.scenario.controller
-        n_l, n_j = len(self.points), len(self.neighbours)
+        n_l = len(self.points)
         par = {
             "x0": cp.Parameter(3),
             "rho0": cp.Parameter(),
             "e": cp.Parameter((n_h, 3)),
-            "nbr": cp.Parameter((n_j, n_h + 1)),
+            "nbr": cp.Parameter((len(self.coupling), n_h + 1)),
             "points": cp.Parameter((n_l, 4)),
             "costs": cp.Parameter(n_l),
         }
@@ -188,12 +232,13 @@ class CvxpyILDMPC(_CvxpyController):
         ]
         cost = (
             cp.sum_squares(x[1:n_h])
-            + self._coupling(rho, par["nbr"], 1, n_h)
+            + self._coupling_cost(rho, par["nbr"], 1, n_h)
             + par["costs"] @ mu
             + settings.terminal_penalty * cp.sum_squares(s)
             + settings.input_regularisation * (cp.sum_squares(u) + cp.sum_squares(mu))
         )
-        return _Compiled(cp.Problem(cp.Minimize(cost), constraints), u, par)
+        variables = {"X": x, "rho": rho, "U": u, "mu": mu, "s": s}
+        return _Compiled(cp.Problem(cp.Minimize(cost), constraints), u, par, variables)
 
     def _fill(
         self,
@@ -211,6 +256,49 @@ class CvxpyILDMPC(_CvxpyController):
         c.params["nbr"].value = self._neighbour_matrix(n_h, neighbour_rho)
         c.params["points"].value = self.points[:, end, :]
         c.params["costs"].value = self.costs[:, end]
+
+    def candidate(self, k: int, n_h: int) -> FloatArray:
+        """The last plan shifted, closed with the best stored iteration's inputs."""
+        if k == 0 or self._last_plan is None:
+            return self.best_u[k : k + n_h].copy()
+        tail = self._last_plan[1:]
+        missing = n_h - len(tail)
+        if missing > 0:
+            tail = np.vstack([tail, self.best_u[k + n_h - missing : k + n_h]])
+        return tail[:n_h]
+
+    def _objective_at(
+        self, c: _Compiled, k: int, u: FloatArray, x: FloatArray, rho: float
+    ) -> float:
+        """The problem's objective at the (feasible) point that the inputs u make."""
+        n_h = len(u)
+        xs, rhos = np.empty((n_h + 1, 3)), np.empty(n_h + 1)
+        xs[0], rhos[0] = x, rho
+        for t in range(n_h):
+            xs[t + 1] = self.a @ xs[t] + self.b @ u[t] + self.offsets[k + t]
+            rhos[t + 1] = rhos[t] + float(self.c @ u[t]) + self.rate
+        mu = np.zeros(len(self.points))
+        mu[0] = 1.0
+        v = c.variables
+        v["X"].value, v["rho"].value, v["U"].value, v["mu"].value = xs, rhos, u, mu
+        v["s"].value = np.append(xs[n_h], rhos[n_h]) - c.params["points"].value[0]
+        return float(c.problem.objective.value)
+
+    def _decide(
+        self, c: _Compiled, k: int, n_h: int, x: FloatArray, rho: float, ok: bool
+    ) -> FloatArray | None:
+        cand = self.candidate(k, n_h)
+        if ok:
+            proposal = np.asarray(c.u.value, dtype=float).copy()
+            proposal_cost = float(c.problem.value)
+            if proposal_cost > self._objective_at(c, k, cand, x, rho):
+                proposal = cand
+            plan = cand + self.step * (proposal - cand)
+        else:
+            plan = cand  # what our controller falls back on
+        plan = np.clip(plan, -self.scenario.u_max, self.scenario.u_max)
+        self._last_plan = plan
+        return plan if ok else None
 
 
 def vertex_matrices(
@@ -233,7 +321,7 @@ class CvxpyRMPC(_CvxpyController):
     """Robot `robot`'s RMPC min-max problem, nominal ρ dynamics, four vertex trajectories."""
 
     def __init__(self, scenario: Scenario, robot: int, name: str = "cvxpy-rmpc-clarabel") -> None:
-        super().__init__(scenario, robot, name)
+        super().__init__(scenario, robot, name, own_coupling(scenario, robot))
         spec = scenario.robots[robot]
         settings = scenario.controller
         self.vertices = vertex_matrices(spec, scenario.dt, settings.uncertainty_bound)
@@ -245,7 +333,7 @@ class CvxpyRMPC(_CvxpyController):
         par = {
             "x0": cp.Parameter(3),
             "rho0": cp.Parameter(),
-            "nbr": cp.Parameter((len(self.neighbours), n_h + 1)),
+            "nbr": cp.Parameter((len(self.coupling), n_h + 1)),
         }
         u = cp.Variable((n_h, 2), name="U")
         gamma = cp.Variable(name="gamma")
@@ -265,7 +353,7 @@ class CvxpyRMPC(_CvxpyController):
         cost = (
             gamma
             + self.input_weight * cp.sum_squares(u)
-            + settings.coupling_weight * self._coupling(rho, par["nbr"], 1, n_h + 1)
+            + settings.coupling_weight * self._coupling_cost(rho, par["nbr"], 1, n_h + 1)
         )
         return _Compiled(cp.Problem(cp.Minimize(cost), constraints), u, par)
 

@@ -111,23 +111,27 @@ def _simulate_section(entries: list[dict[str, Any]]) -> list[str]:
     lines = [
         '## Whole in-process run: `simulate(scenario, "ildmpc", Q)`',
         "",
-        "| scenario | iterations run | wall s (median) | wall s (min) | CPU s | solver s "
-        "| failed solves | Φ first → last | load |",
-        "|---|---|---:|---:|---:|---:|---:|---|---|",
+        "| scenario | BLAS threads | iterations run | wall s (median) | wall s (min) | CPU s "
+        "| solver s | failed solves | Φ first → last | load |",
+        "|---|---|---|---:|---:|---:|---:|---:|---|---|",
     ]
     for e in entries:
+        threads = "1" if isinstance(e.get("env"), dict) else "default"
         first = e["runs"][0]
+        initial = e["initial_runs"]
         median_cpu = sorted(r["cpu_s"] for r in e["runs"])[len(e["runs"]) // 2]
         lines.append(
-            f"| {e['scenario']} | {first['iterations_run']} ({e['initial_runs']} DMPC + "
-            f"{first['iterations_run'] - e['initial_runs']} ILDMPC of {e['learning_iterations']}"
+            f"| {e['scenario']} | {threads} | {first['iterations_run']} ({initial} DMPC + "
+            f"{first['iterations_run'] - initial} ILDMPC of {e['learning_iterations']}"
             f"{', converged' if first['converged'] else ''}) "
             f"| {e['wall_s_median']:.2f} | {e['wall_s_min']:.2f} | {median_cpu:.2f} "
             f"| {first['solve_s_total']:.2f} | {first['failed_solves']} "
             f"| {first['phi'][0]:.3f} → {first['phi'][-1]:.3f} "
             f"| {e['load_before']} → {e['load_after']} |"
         )
-    lane = [e for e in entries if e["scenario"] == "lane-change"]
+    lane = [
+        e for e in entries if e["scenario"] == "lane-change" and not isinstance(e.get("env"), dict)
+    ]
     if lane and lane[0]["learning_iterations"] == 10:
         wall = lane[0]["wall_s_median"]
         verdict = "meets" if wall < SIMULATE_TARGET_S else "does not meet"

@@ -34,7 +34,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from benchmarks.report import render_markdown
-from benchmarks.simulate_time import time_simulate
+from benchmarks.simulate_time import time_simulate, time_simulate_single_thread
 from benchmarks.timing import OURS, PEERS, load_average, run_interleaved, summarise
 from benchmarks.workload import build_workload
 from ildmpc.scenario import ScenarioError, load_scenario
@@ -159,7 +159,7 @@ def _git(*argv: str) -> str:
         )
     except (OSError, subprocess.SubprocessError):
         return ""
-    return done.stdout.strip() if done.returncode == 0 else ""
+    return done.stdout.rstrip() if done.returncode == 0 else ""  # porcelain lines start " M"
 
 
 def machine() -> dict[str, Any]:
@@ -278,6 +278,17 @@ def run_simulate(settings: dict[str, Any]) -> list[dict[str, Any]]:
             settings["repeats"],
         )
         out.append(result)
+        load_before = load_average()
+        try:
+            single = time_simulate_single_thread(
+                scenario, settings["simulate_iterations"], settings["repeats"]
+            )
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError) as exc:
+            log.warning("simulate %s, BLAS on one thread: %s", scenario, exc)
+            continue
+        single["load_before"], single["load_after"] = load_before, load_average()
+        log.info("simulate %s, BLAS on one thread: %.2f s", scenario, single["wall_s_median"])
+        out.append(single)
     return out
 
 

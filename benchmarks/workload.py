@@ -19,6 +19,7 @@ import copy
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,16 +72,14 @@ class Workload:
 
 
 class _Recorder:
-    """Stands in for a controller in run_iteration and keeps the arguments of each solve."""
+    """Stands in for a controller in run_iteration and keeps the arguments of each solve;
+    everything else (horizon, reset, initial_plan, listens_to, …) is the controller's own."""
 
     def __init__(self, inner: RobotController, robot: int, log: list[Problem]) -> None:
         self.inner, self.robot, self.log = inner, robot, log
 
-    def horizon(self, k: int) -> int:
-        return self.inner.horizon(k)
-
-    def reset(self) -> None:
-        self.inner.reset()
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
 
     def solve(
         self, k: int, x: FloatArray, rho: float, neighbour_rho: Mapping[int, FloatArray]

@@ -60,10 +60,15 @@ def test_cvxpy_peers_give_our_first_input(workload: Workload) -> None:
     names = ("ildmpc", "rmpc", "cvxpy-clarabel", "cvxpy-rmpc-clarabel")
     summary = summarise(run_interleaved(workload, names, max_samples=3))
     for key in ("cvxpy-clarabel vs ildmpc", "cvxpy-rmpc-clarabel vs rmpc"):
-        agreement = summary["agreement"][key]
-        assert agreement["compared"] == 3 * workload.scenario.n, key
-        # Both sides solve to ~1e-6; a different problem would differ by 1e-2 or more.
-        assert agreement["max_abs_du"] < 1e-4, (key, agreement)
+        assert summary["agreement"][key]["compared"] == 3 * workload.scenario.n, key
+    # ILDMPC: our OSQP stops at 1e-6 residuals without polishing, which with the 1e6 slack
+    # weight leaves up to ~1e-3 in u (1e-7 at tight tolerances); a different problem (no
+    # cooperative terms, or no cooperative step) differs by 5e-3 in the median, 0.3 at most.
+    ildmpc = summary["agreement"]["cvxpy-clarabel vs ildmpc"]
+    assert ildmpc["median_abs_du"] < 1e-5 and ildmpc["max_abs_du"] < 1e-2, ildmpc
+    # RMPC: both sides are Clarabel at its default tolerances.
+    rmpc = summary["agreement"]["cvxpy-rmpc-clarabel vs rmpc"]
+    assert rmpc["max_abs_du"] < 1e-4, rmpc
 
 
 def test_command_writes_results(tmp_path: Path) -> None:
@@ -74,8 +79,11 @@ def test_command_writes_results(tmp_path: Path) -> None:
     (entry,) = results["solve_times"]
     assert entry["horizon"] == 10 and entry["problems"] == 2 * 5
     assert entry["contenders"]["ildmpc"]["solve_ms"]["median"] > 0
-    (run,) = results["simulate"]
-    assert run["runs"][0]["iterations_run"] == 3 and run["wall_s_median"] > 0
+    default, single = results["simulate"]  # in process, then a child with BLAS on 1 thread
+    assert single["env"]["OPENBLAS_NUM_THREADS"] == "1"
+    for run in (default, single):
+        assert run["runs"][0]["iterations_run"] == 3 and run["wall_s_median"] > 0
+    assert default["runs"][0]["phi"] == single["runs"][0]["phi"]  # the same run, bit for bit
     assert results["machine"]["cpu_count"] >= 1 and results["machine"]["versions"]["numpy"]
     text = (tmp_path / "results.md").read_text()
     assert "RMPC / ILDMPC" in text and "lane-change" in text
