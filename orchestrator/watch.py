@@ -1,0 +1,232 @@
+"""`watch`: the live dashboard, attached read-only to a running fleet.
+
+    python -m orchestrator watch --connect tcp/127.0.0.1:PORT [--run-id ID]
+
+It opens its own Zenoh session in client mode (multicast scouting and gossip off),
+waits for the router and for a run's orchestrator (the only run on that router, unless
+`--run-id` names one), subscribes to the run's states, commands, `control` key and
+liveliness tokens — callbacks only enqueue — and shows `orchestrator.dashboard` until
+the run stops (exit 0), is aborted or loses its orchestrator (exit 1), or Ctrl-C /
+SIGTERM detaches it (exit 130 / 143). It publishes nothing, queries nothing and declares
+no token: the fleet's control loop never waits for it.
+
+The wire carries no description of the scenario, so watch builds it from the same
+options `launch` got (`--scenario`, `--robots`, `--nominal`, `--samples`, `--controller`,
+`--iterations`; the defaults are launch's). `subscribe` is also what `launch` calls to
+show the dashboard in-process (see orchestrator/dashboard.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import time
+from collections.abc import Callable
+from contextlib import suppress
+from typing import Any
+
+import zenoh
+from rich import get_console
+from rich.console import Console
+
+from ildmpc.iteration import CONTROLLERS
+from ildmpc.scenario import Scenario
+from ildmpc.wire import CMD, CONTROL, STATE, Keys
+from orchestrator.cli import BadInput
+from orchestrator.dashboard import FINISHED, Dashboard, FleetMonitor
+from orchestrator.options import DEFAULT_SCENARIO, positive_int
+from orchestrator.zenoh_util import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    Terminated,
+    add_zenoh_arguments,
+    child_scenario,
+    install_signal_handlers,
+    zenoh_config,
+)
+
+log = logging.getLogger("orchestrator.watch")
+
+_RETRY_S = 0.2
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 seconds, got {text!r}")
+    return value
+
+
+def _refresh_rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number per second, got {text!r}") from None
+    if not 0.5 <= value <= 30:
+        raise argparse.ArgumentTypeError(f"must be between 0.5 and 30 per second, got {text!r}")
+    return value
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "watch",
+        help="the live dashboard, attached read-only to a running fleet",
+        description="Attach read-only to a running fleet and show its live dashboard. Give "
+        "the scenario options the run was launched with (the defaults are launch's).",
+    )
+    add_zenoh_arguments(p)
+    p.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help="the run's scenario: a built-in name or a TOML file (default: lane-change)",
+    )
+    p.add_argument("--controller", choices=CONTROLLERS, default="ildmpc")
+    p.add_argument("--iterations", type=positive_int, default=None)
+    p.add_argument("--robots", type=positive_int, default=None)
+    p.add_argument("--nominal", action="store_true")
+    p.add_argument("--samples", type=positive_int, default=None)
+    p.add_argument(
+        "--wait",
+        type=_positive_seconds,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for the router and the run to appear (default 30)",
+    )
+    p.add_argument(
+        "--refresh",
+        type=_refresh_rate,
+        default=4.0,
+        metavar="HZ",
+        help="screen refreshes per second (default 4)",
+    )
+    p.set_defaults(run=run)
+
+
+# --------------------------------------------------------------------------- zenoh
+
+
+class Subscription:
+    """The subscribers `subscribe` declared; `close()` undeclares them (idempotent, and
+    harmless once their session is closed)."""
+
+    def __init__(self, entities: list[Any]) -> None:
+        self._entities = entities
+
+    def close(self) -> None:
+        entities, self._entities = self._entities, []
+        for entity in reversed(entities):
+            with suppress(zenoh.ZError):
+                entity.undeclare()
+
+
+def subscribe(session: zenoh.Session, keys: Keys, sink: Callable[..., None]) -> Subscription:
+    """Declare what the dashboard needs on `session`; every callback only calls
+    `sink(tag, key, payload)` / `sink("alive", key, is_put)` (which must only enqueue)."""
+
+    def data(tag: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            sink(tag, str(sample.key_expr), sample.payload.to_bytes())
+
+        return on_sample
+
+    def on_token(sample: zenoh.Sample) -> None:
+        sink("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    entities: list[Any] = []
+    try:
+        entities.append(
+            session.liveliness().declare_subscriber(
+                f"{keys.prefix}/alive/**", on_token, history=True
+            )
+        )
+        entities.append(session.declare_subscriber(keys.control, data(CONTROL)))
+        entities.append(session.declare_subscriber(keys.robots(STATE), data(STATE)))
+        entities.append(session.declare_subscriber(keys.robots(CMD), data(CMD)))
+    except BaseException:
+        Subscription(entities).close()
+        raise
+    return Subscription(entities)
+
+
+def connect(endpoint: str, args: argparse.Namespace, deadline: float) -> zenoh.Session:
+    """A client session to `endpoint`, retried until the monotonic `deadline`."""
+    conf = zenoh_config(mode="client", connect=endpoint, base=args.zenoh_config)
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise ConnectionError(f"cannot connect to {endpoint}: {exc}") from None
+        time.sleep(_RETRY_S)
+
+
+def find_runs(session: zenoh.Session, timeout: float = 0.5) -> list[str]:
+    """The run ids whose orchestrator is alive on this router (a liveliness query)."""
+    runs = set()
+    for reply in session.liveliness().get("ildmpc/*/alive/orchestrator/*", timeout=timeout):
+        if reply.ok is not None:
+            runs.add(str(reply.ok.key_expr).split("/")[1])
+    return sorted(runs)
+
+
+def choose_run(session: zenoh.Session, endpoint: str, deadline: float) -> str:
+    while True:
+        runs = find_runs(session)
+        if len(runs) == 1:
+            return runs[0]
+        if len(runs) > 1:
+            raise BadInput(f"several runs on {endpoint}: {', '.join(runs)}; pick one with --run-id")
+        if time.monotonic() >= deadline:
+            raise ConnectionError(f"no run on {endpoint} (no orchestrator alive)")
+        time.sleep(_RETRY_S)
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise BadInput(f"--zenoh-config: {args.zenoh_config}: no such file")
+    if args.run_id is not None:
+        try:
+            Keys(args.run_id)
+        except ValueError as exc:
+            raise BadInput(f"--run-id: {exc}") from None
+    scenario = child_scenario(args)
+    console = get_console()
+    install_signal_handlers()
+    try:
+        return _watch(args, scenario, console)
+    except ConnectionError as exc:
+        Console(stderr=True).print(f"watch: {exc}", highlight=False, soft_wrap=True)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        console.print("watch: detached (Ctrl-C)", highlight=False)
+        return 130
+    except Terminated:
+        console.print("watch: detached (SIGTERM)", highlight=False)
+        return 128 + signal.SIGTERM
+
+
+def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> int:
+    deadline = time.monotonic() + args.wait
+    with connect(args.connect, args, deadline) as session:
+        run_id = args.run_id or choose_run(session, args.connect, deadline)
+        monitor = FleetMonitor(
+            scenario, run_id=run_id, controller=args.controller, iterations=args.iterations
+        )
+        dash = Dashboard(monitor, console, refresh_per_second=args.refresh)
+        subscription = subscribe(session, Keys(run_id), dash.put)
+        try:
+            with dash:
+                while not dash.wait(0.25):
+                    if monitor.orchestrator_alive is None and time.monotonic() >= deadline:
+                        raise ConnectionError(f"no run {run_id} on {args.connect}")
+        finally:
+            subscription.close()
+    console.print(f"watch: run {run_id} {monitor.status} ({monitor.reason})", highlight=False)
+    return EXIT_OK if monitor.status == FINISHED else EXIT_FAILURE
