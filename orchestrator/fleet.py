@@ -219,10 +219,14 @@ class Fleet:
             s.liveliness().declare_subscriber(
                 f"{keys.prefix}/alive/**", ev.liveliness_handler(), history=True
             ),
-            s.declare_subscriber(keys.robots(STATE), ev.sample_handler("state")),
-            s.declare_subscriber(keys.robots(CMD), ev.sample_handler("cmd")),
             s.declare_queryable(f"{keys.prefix}/memory/*/*", lambda query: ev.put("query", query)),
         ]
+        # Every state and command of every sample passes here: through channels drained
+        # by threads of ours, not callbacks, which would hold up the router's routing.
+        for tag in (STATE, CMD):
+            sub = s.declare_subscriber(keys.robots(tag), zenoh.handlers.FifoChannel(1 << 16))
+            self._declared.append(sub)
+            ev.drain(tag, sub)
         self._control = s.declare_publisher(keys.control, congestion_control=_BLOCK)
         self._declared.append(self._control)
         self._declared.append(s.liveliness().declare_token(keys.alive("orchestrator")))

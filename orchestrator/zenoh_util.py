@@ -15,6 +15,7 @@ import queue
 import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -121,6 +122,21 @@ class EventQueue:
             put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))
 
         return on_sample
+
+    def drain(self, tag: str, subscriber: zenoh.Subscriber) -> threading.Thread:
+        """Feed the queue from a channel subscriber (`zenoh.handlers.FifoChannel`) on a
+        thread of our own, so that Zenoh's receiving thread never waits for the GIL. In the
+        router that matters: a Python callback there delays the routing of the message to
+        everyone else. The thread ends when the subscriber is undeclared."""
+        put = self._q.put
+
+        def run() -> None:
+            for sample in subscriber:
+                put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+
+        thread = threading.Thread(target=run, name=f"drain {tag}", daemon=True)
+        thread.start()
+        return thread
 
     def liveliness_handler(self, tag: str = "alive") -> Callable[[zenoh.Sample], None]:
         put = self._q.put
