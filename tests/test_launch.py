@@ -37,6 +37,7 @@ from ildmpc.iteration import IterationSpec
 from ildmpc.memory import INITIAL
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
+from orchestrator import cli
 from orchestrator.store import IterationStore
 from orchestrator.zenoh_util import free_endpoint, zenoh_config
 
@@ -219,7 +220,7 @@ async def test_bad_messages_in_a_live_run_are_rejected_and_change_nothing(
 
 def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with running(launch_argv(out, *PATIENT)) as proc:
+    with running(launch_argv(out, "--samples", "60", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
         kids = children_of(proc.pid)
         assert len(kids) == 6  # the plant and five agents
@@ -235,7 +236,7 @@ def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Pa
 
 @pytest.mark.parametrize(("sig", "status"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_stops_every_process(tmp_path: Path, sig: signal.Signals, status: int) -> None:
-    with running(launch_argv(tmp_path / "run", *PATIENT)) as proc:
+    with running(launch_argv(tmp_path / "run", "--samples", "60", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
         kids = children_of(proc.pid)
         os.kill(proc.pid, sig)
@@ -249,7 +250,7 @@ def test_a_signal_stops_every_process(tmp_path: Path, sig: signal.Signals, statu
 def test_children_die_with_a_killed_orchestrator(tmp_path: Path) -> None:
     """SIGKILL gives the orchestrator no chance to clean up: the children go anyway (the
     kernel's parent-death signal), without the test killing their process group."""
-    with running(launch_argv(tmp_path / "run", *PATIENT)) as proc:
+    with running(launch_argv(tmp_path / "run", "--samples", "60", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
         kids = [pid for pid, _ in children_of(proc.pid)]
         assert len(kids) == 6
@@ -283,12 +284,18 @@ def _busy_port() -> tuple[socket.socket, str]:
         ["--robots", "1"],
     ],
 )
-def test_bad_launch_input_is_one_line_and_status_2(tmp_path: Path, args: list[str]) -> None:
-    argv = [sys.executable, "-m", "orchestrator", "launch", "--out", str(tmp_path / "r"), *args]
-    result = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+def test_bad_launch_input_is_one_line_and_status_2(
+    tmp_path: Path, args: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    # In this process: bad input is refused before any process or session is started.
+    try:
+        status = cli.main(["launch", "--out", str(tmp_path / "r"), *args])
+    except SystemExit as exc:  # argparse's own errors
+        status = exc.code
+    assert status == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_busy_listen_port_is_bad_input(tmp_path: Path) -> None:
