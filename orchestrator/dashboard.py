@@ -114,6 +114,9 @@ _BARS = " ▁▂▃▄▅▆▇█"
 _CHART_ROWS = 3  # lines of the Φ bar chart
 _BOTTOM_LINES = _CHART_ROWS + 3  # title, chart, axis, summary
 _HEADER_LINES = 2
+# What a bug in folding one event raises; not Exception, which would also swallow the
+# exception a signal handler raises in the thread that happens to be folding.
+_FOLD_BUGS = (ArithmeticError, AttributeError, LookupError, TypeError, ValueError)
 _TABLE_HEAD_LINES = 2  # column names and the rule under them
 
 
@@ -864,7 +867,7 @@ class Dashboard:
                     return
                 try:
                     self.monitor.feed(event)
-                except Exception:  # a bug here must not take the display (or launch) down
+                except _FOLD_BUGS:  # a bug here must not take the display (or launch) down
                     if not self._failed:
                         self._failed = True
                         log.exception("dashboard: could not fold %r", event[:2])

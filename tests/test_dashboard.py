@@ -9,6 +9,7 @@ the simulator computed on its own.
 
 from __future__ import annotations
 
+import signal
 import threading
 from dataclasses import replace
 
@@ -43,6 +44,7 @@ from orchestrator.dashboard import (
     FleetSnapshot,
     render,
 )
+from orchestrator.zenoh_util import Terminated, install_signal_handlers
 
 SAMPLES = 12
 RUN = "test-run"
@@ -470,3 +472,34 @@ def test_iterations_total_follows_the_schedule():
     m = FleetMonitor(scenario, controller="ildmpc", iterations=4)
     assert m.iterations_total == len(Schedule(scenario, "ildmpc", 4).initial_runs()) + 4
     assert FleetMonitor(scenario, controller="dmpc", iterations=4).iterations_total == 1
+
+
+def test_a_signal_while_folding_reaches_the_caller_and_a_fold_bug_does_not(run5, monkeypatch):
+    """SIGTERM's handler raises Terminated in whatever the main thread is doing, folding
+    included: the dashboard must let it through; a bug in folding one event it logs."""
+    scenario, iterations = run5
+    m = monitor_for(scenario)
+    dash = Dashboard(m, Console(record=True, width=100, color_system=None))
+    fold = m.feed
+
+    def feed(event: tuple) -> None:
+        if event[0] == "bug":
+            raise IndexError("a bug in folding")
+        if event[0] == "signal":
+            signal.raise_signal(signal.SIGTERM)
+        fold(event)
+
+    monkeypatch.setattr(m, "feed", feed)
+    previous = signal.getsignal(signal.SIGTERM)
+    install_signal_handlers()
+    try:
+        dash.put("bug")
+        dash.put(*state_msg(iterations[0], 0, 0))
+        assert not dash.wait(0.01)
+        assert dash.snapshot().q == 0  # the event after the bug was folded
+        dash.put("signal")
+        with pytest.raises(Terminated):
+            dash.wait(1.0)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
