@@ -1,0 +1,272 @@
+"""`watch` against a live run, in a pseudo-terminal whose screen a terminal emulator (pyte)
+keeps, as a person would see it.
+
+Real processes: `launch` (its router, the plant and an agent per robot) on a free
+loopback port, and `watch` attached to it from its own client session. Every process is
+started in its own process group and the groups are killed when a test leaves, passed or
+failed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+import select
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pyte
+import pytest
+
+from ildmpc.scenario import load_scenario
+from orchestrator.zenoh_util import free_endpoint
+
+REPO = Path(__file__).resolve().parents[1]
+ROWS, COLS = 24, 80
+# Bounds on a broken test's run time on a shared machine; never what a test asserts.
+PATIENCE = 90.0
+LAUNCH_WAITS = ["--plan-timeout", "30", "--cmd-timeout", "30", "--stall-timeout", "60"]
+
+
+def short_scenario(directory: Path, samples: int) -> Path:
+    """lane-change.toml with T = samples and one learning iteration."""
+    text = Path(load_scenario("lane-change").source).read_text()
+    text, a = re.subn(r"(?m)^samples = 200\b", f"samples = {samples}", text)
+    text, b = re.subn(r"(?m)^iterations = 10\b", "iterations = 1", text)
+    assert a == b == 1
+    path = directory / "lane-change.toml"
+    path.write_text(text)
+    return path
+
+
+class Terminal:
+    """A process on the slave side of a pty, and the screen its output draws."""
+
+    def __init__(self, argv: list[str], rows: int = ROWS, cols: int = COLS) -> None:
+        master, slave = os.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+        env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": str(cols), "LINES": str(rows)}
+        for name in ("NO_COLOR", "FORCE_COLOR", "TERM_PROGRAM"):
+            env.pop(name, None)
+        self.proc = subprocess.Popen(
+            argv,
+            cwd=REPO,
+            env=env,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            start_new_session=True,  # its own session and process group ...
+            preexec_fn=lambda: fcntl.ioctl(0, termios.TIOCSCTTY, 0),  # ... and this tty
+        )
+        os.close(slave)
+        self.fd = master
+        self.screen = pyte.Screen(cols, rows)
+        self.stream = pyte.ByteStream(self.screen)
+        self.eof = False
+
+    def pump(self, timeout: float) -> None:
+        """Read what the process wrote within `timeout` seconds onto the screen."""
+        if self.eof:
+            time.sleep(timeout)
+            return
+        ready, _, _ = select.select([self.fd], [], [], timeout)
+        if ready:
+            try:
+                data = os.read(self.fd, 65536)
+            except OSError:  # EIO: every writer of the slave side is gone
+                data = b""
+            if data:
+                self.stream.feed(data)
+            else:
+                self.eof = True
+
+    def text(self) -> str:
+        return "\n".join(line.rstrip() for line in self.screen.display)
+
+    def wait_for(self, seen: Callable[[str], bool], timeout: float = PATIENCE) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.pump(0.05)
+            screen = self.text()
+            if seen(screen):
+                return screen
+        raise AssertionError(f"not seen in {timeout} s; the screen:\n{self.text()}")
+
+    def wait_exit(self, timeout: float = PATIENCE) -> int:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.pump(0.05)
+            if self.proc.poll() is not None:
+                while not self.eof:
+                    self.pump(0.05)
+                return self.proc.returncode
+        raise AssertionError(f"watch did not exit in {timeout} s; the screen:\n{self.text()}")
+
+    def type(self, data: bytes) -> None:
+        os.write(self.fd, data)
+
+    def close(self) -> None:
+        kill_group(self.proc)
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def watching(*args: str) -> Iterator[Terminal]:
+    term = Terminal([sys.executable, "-m", "orchestrator", "watch", *args])
+    try:
+        yield term
+    finally:
+        term.close()
+
+
+@contextlib.contextmanager
+def launched(scenario: Path, out: Path, endpoint: str, run_id: str) -> Iterator[subprocess.Popen]:
+    argv = [sys.executable, "-m", "orchestrator", "launch", "--scenario", str(scenario)]
+    argv += ["--listen", endpoint, "--run-id", run_id, "--out", str(out), *LAUNCH_WAITS]
+    proc = subprocess.Popen(
+        argv,
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        yield proc
+    finally:
+        kill_group(proc)
+        with contextlib.suppress(ValueError, OSError):
+            proc.stdout.close()
+
+
+def finish(proc: subprocess.Popen) -> str:
+    output, _ = proc.communicate(timeout=PATIENCE)
+    assert proc.returncode == 0, output
+    return output
+
+
+def robot_rows(screen: str) -> dict[int, list[str]]:
+    rows = {}
+    for line in screen.splitlines():
+        cells = line.split()
+        if len(cells) == 11 and cells[0].isdigit() and cells[1] in ("up", "left", "DEAD", "?"):
+            rows[int(cells[0])] = cells
+    return rows
+
+
+def test_watch_shows_a_live_run_and_exits_when_it_stops(tmp_path):
+    scenario = short_scenario(tmp_path, samples=30)
+    endpoint, run_id = free_endpoint(), "watched"
+    # watch first: it waits for the router, then for the run, so it sees all of it.
+    with (
+        watching("--connect", endpoint, "--scenario", str(scenario), "--wait", "60") as term,
+        launched(scenario, tmp_path / "run", endpoint, run_id) as launch,
+    ):
+        running = term.wait_for(lambda s: "running" in s and "sample" in s)
+        status = term.wait_exit()
+        final = term.text()
+        finish(launch)
+    assert status == 0, final
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    phi = [it["phi"] for it in summary["iterations"]]
+    assert len(phi) == 3  # two DMPC runs seed the memory, one learning iteration
+
+    # While it ran: the header, the progress line and a row per robot.
+    assert f"run {run_id}" in running
+    assert re.search(r"iteration \d/3 \(q=\d", running), running
+    assert sorted(robot_rows(running)) == [1, 2, 3, 4, 5], running
+
+    # At the end: the whole dashboard on the screen (nothing scrolled off), every robot
+    # at the last sample, Φ of the last iteration as the run's summary has it.
+    lines = final.splitlines()
+    assert lines[0].startswith("lane-change · 5 robots · controller ildmpc"), final
+    assert "finished" in lines[0]
+    assert "iteration 3/3 (q=2, learning, ildmpc) · sample 30/30" in final
+    rows = robot_rows(final)
+    assert sorted(rows) == [1, 2, 3, 4, 5], final
+    assert all(cells[2] == "30" and cells[7:] == ["0"] * 4 for cells in rows.values()), final
+    assert f"Φ₂ = {phi[2]:.4f}" in final, final
+    change = phi[2] / phi[1] - 1
+    assert f"{change:+.2%}".replace("-", "−") + " vs q1" in final, final
+    assert "stop: run finished" in final
+    assert f"watch: run {run_id} finished (stop: run finished)" in final
+    assert "died" not in final and "Traceback" not in final
+
+
+def test_ctrl_c_and_sigterm_detach_watch_and_the_run_goes_on(tmp_path):
+    scenario = short_scenario(tmp_path, samples=200)
+    endpoint, run_id = free_endpoint(), "detached"
+    args = ["--connect", endpoint, "--run-id", run_id, "--scenario", str(scenario)]
+    with (
+        watching(*args, "--wait", "60") as first,
+        watching(*args, "--wait", "60") as second,
+        launched(scenario, tmp_path / "run", endpoint, run_id) as launch,
+    ):
+        for term in (first, second):
+            term.wait_for(lambda s: "running" in s and re.search(r"sample [1-9]\d*/200", s))
+        first.type(b"\x03")  # Ctrl-C on its terminal: SIGINT to its process group
+        second.proc.send_signal(signal.SIGTERM)
+        codes = first.wait_exit(), second.wait_exit()
+        assert codes == (130, 128 + signal.SIGTERM), f"{codes}\n{first.text()}\n{second.text()}"
+        output = finish(launch)
+    assert "watch: detached (Ctrl-C)" in first.text()
+    assert "watch: detached (SIGTERM)" in second.text()
+    for term in (first, second):
+        assert "Traceback" not in term.text()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert len(summary["iterations"]) == 3, output
+
+
+def test_watch_without_a_router_says_so_in_one_line():
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "orchestrator",
+            "watch",
+            "--connect",
+            free_endpoint(),
+            "--wait",
+            "0.5",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=PATIENCE,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and "cannot connect to tcp/127.0.0.1:" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--scenario", "no-such-scenario"], "no-such-scenario"),
+        (["--run-id", "no spaces"], "--run-id"),
+        (["--wait", "0"], "--wait"),
+    ],
+)
+def test_bad_input_is_one_line_and_status_2(args, says):
+    argv = [sys.executable, "-m", "orchestrator", "watch", "--connect", free_endpoint(), *args]
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=PATIENCE)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and says in proc.stderr
+    assert "Traceback" not in proc.stderr
