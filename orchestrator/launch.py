@@ -125,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = config.scenario
     out = args.out or default_out("launch", scenario)
     console = Console(soft_wrap=True, highlight=False)
+    errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
 
     def ready(endpoint: str) -> None:
@@ -157,10 +158,10 @@ def run(args: argparse.Namespace) -> int:
         except ListenError as exc:
             raise BadInput(f"--listen: {exc}") from None
         except FleetFailure as exc:
-            console.print(f"[red]launch failed:[/red] {exc}")
+            errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
         except Terminated:
-            console.print("launch: terminated (SIGTERM); every process stopped")
+            errors.print("launch: terminated (SIGTERM); every process stopped")
             return 128 + signal.SIGTERM
     summary = run_summary(
         scenario=scenario.name,

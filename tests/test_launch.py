@@ -226,9 +226,9 @@ def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Pa
         assert len(kids) == 6  # the plant and five agents
         (victim,) = [pid for pid, cmd in kids if "-m agents --robot 3 " in cmd]
         os.kill(victim, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == 1, stderr
-        assert "launch failed: agent 3 was killed by SIGKILL during iteration" in stdout
+        assert "launch failed: agent 3 was killed by SIGKILL during iteration" in stderr
         assert group_members(proc.pid) == []
         assert not any(alive(pid) for pid, _ in kids)
     assert not (out / "summary.json").exists()
