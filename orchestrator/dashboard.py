@@ -54,8 +54,10 @@ How `launch` shows it in-process (stdout a terminal, no `--no-dashboard`)::
         if subscription is not None:
             subscription.close()  # harmless after the fleet has closed its session
 
-`subscribe` only declares subscribers whose callbacks enqueue (to the dashboard's queue):
-the fleet's control loop never waits for the dashboard. `python -m orchestrator watch`
+`subscribe` only declares subscribers: states and commands through ring channels drained
+by threads of its own (no Python in Zenoh's routing thread; a full ring drops its oldest
+sample rather than wait), control and liveliness through callbacks that only enqueue.
+The fleet's control loop never waits for the dashboard. `python -m orchestrator watch`
 does the same from its own client session (orchestrator/watch.py).
 """
 
@@ -68,6 +70,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from contextlib import suppress
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,6 +112,7 @@ ENDED = (FINISHED, ABORTED, LOST)
 # Event levels.
 INFO, WARN, ERROR = "info", "warn", "error"
 
+_STOP_SKEW = 1.0  # s: a token lost this long before the stop was folded left because of it
 _SOLVE_WINDOW = 1000  # solve times kept per robot for the p99
 _BARS = " ▁▂▃▄▅▆▇█"
 _CHART_ROWS = 3  # lines of the Φ bar chart
@@ -321,6 +325,7 @@ class FleetMonitor:
         self._iterations: dict[int, _Iteration] = {}  # unfinished ones, at most two
         self._told: set[tuple[str, str]] = set()
         self._fleet_up_told = False
+        self._deaths: list[tuple[tuple[str, int], Event]] = []
         self._ended_at: float | None = None
         self.q: int | None = None
 
@@ -448,11 +453,11 @@ class FleetMonitor:
                 )
                 return
             r = self.robots[index - 1]
-            before, r.link = r.link, self._link(f"agent {index}", r.link, alive, over)
+            before, r.link = r.link, self._link(("agent", index), r.link, alive, over)
             if before == DEAD and r.link == UP:
                 r.restarts += 1
         elif role == "plant":
-            self.plant = self._link("plant", self.plant, alive, over)
+            self.plant = self._link(("plant", 0), self.plant, alive, over)
         elif role == "orchestrator":
             self.orchestrator_alive = alive
             if not alive:
@@ -461,7 +466,8 @@ class FleetMonitor:
             self._fleet_up_told = True
             self._event(f"fleet alive: plant and {self.n} agents")
 
-    def _link(self, name: str, link: str, alive: bool, over: bool) -> str:
+    def _link(self, who: tuple[str, int], link: str, alive: bool, over: bool) -> str:
+        name = f"agent {who[1]}" if who[0] == "agent" else who[0]
         if alive:
             if link == DEAD:
                 self._event(f"{name} is back (restarted)", WARN)
@@ -469,7 +475,8 @@ class FleetMonitor:
         if over:
             return LEFT  # leaving after the stop is what every process does
         if link == UP:
-            self._event(f"{name} died (liveliness lost)", ERROR)
+            event = self._event(f"{name} died (liveliness lost)", ERROR)
+            self._deaths.append((who, event))
         return DEAD
 
     def _end(self, status: str, reason: str, level: str) -> None:
@@ -477,7 +484,24 @@ class FleetMonitor:
             return
         self.status, self.reason = status, reason
         self._ended_at = self.clock()
+        if status == FINISHED:
+            self._left_before_the_stop()
         self._event(reason, level)
+
+    def _left_before_the_stop(self) -> None:
+        """Liveliness changes and the stop come by different ways (the stop can be folded
+        after the tokens of the processes it stopped are gone): a "death" in the last
+        `_STOP_SKEW` seconds before a stop was a process leaving because of it."""
+        for who, event in self._deaths:
+            if self._ended_at is None or self._ended_at - event.t > _STOP_SKEW:
+                continue
+            with suppress(ValueError):
+                self.events.remove(event)
+            if who[0] == "agent" and self.robots[who[1] - 1].link == DEAD:
+                self.robots[who[1] - 1].link = LEFT
+            elif who[0] == "plant" and self.plant == DEAD:
+                self.plant = LEFT
+        self._deaths.clear()
 
     def _rejected(self, it: _Iteration | None, i: int, count: int, who: str) -> None:
         if count <= 0:
@@ -528,8 +552,10 @@ class FleetMonitor:
 
     # ------------------------------------------------------------------ out
 
-    def _event(self, text: str, level: str = INFO) -> None:
-        self.events.append(Event(self.clock(), text, level))
+    def _event(self, text: str, level: str = INFO) -> Event:
+        event = Event(self.clock(), text, level)
+        self.events.append(event)
+        return event
 
     def _event_once(self, what: tuple[str, str], text: str, level: str) -> None:
         if what not in self._told:

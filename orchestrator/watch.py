@@ -5,10 +5,11 @@
 It opens its own Zenoh session in client mode (multicast scouting and gossip off),
 waits for the router and for a run's orchestrator (the only run on that router, unless
 `--run-id` names one), subscribes to the run's states, commands, `control` key and
-liveliness tokens — callbacks only enqueue — and shows `orchestrator.dashboard` until
-the run stops (exit 0), is aborted or loses its orchestrator (exit 1), or Ctrl-C /
-SIGTERM detaches it (exit 130 / 143). It publishes nothing, queries nothing and declares
-no token: the fleet's control loop never waits for it.
+liveliness tokens (see `subscribe`: nothing it does can hold up the router), and shows
+`orchestrator.dashboard` until the run stops (exit 0), is aborted or loses its
+orchestrator (exit 1), or Ctrl-C / SIGTERM detaches it (exit 130 / 143). It publishes
+nothing, queries nothing and declares no token: the fleet's control loop never waits
+for it.
 
 The wire carries no description of the scenario, so watch builds it from the same
 options `launch` got (`--scenario`, `--robots`, `--nominal`, `--samples`, `--controller`,
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import threading
 import time
 from collections.abc import Callable
 from contextlib import suppress
@@ -49,6 +51,7 @@ from orchestrator.zenoh_util import (
 log = logging.getLogger("orchestrator.watch")
 
 _RETRY_S = 0.2
+_RING = 1 << 14  # samples a ring channel holds before it drops its oldest
 
 
 def _positive_seconds(text: str) -> float:
@@ -110,46 +113,67 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 class Subscription:
-    """The subscribers `subscribe` declared; `close()` undeclares them (idempotent, and
-    harmless once their session is closed)."""
+    """What `subscribe` declared; `close()` undeclares it and lets its threads end
+    (idempotent, and harmless once the session is closed)."""
 
-    def __init__(self, entities: list[Any]) -> None:
+    def __init__(self, entities: list[Any], threads: list[threading.Thread]) -> None:
         self._entities = entities
+        self._threads = threads
 
     def close(self) -> None:
         entities, self._entities = self._entities, []
         for entity in reversed(entities):
             with suppress(zenoh.ZError):
                 entity.undeclare()
+        threads, self._threads = self._threads, []
+        for thread in threads:
+            thread.join(timeout=2.0)
 
 
 def subscribe(session: zenoh.Session, keys: Keys, sink: Callable[..., None]) -> Subscription:
-    """Declare what the dashboard needs on `session`; every callback only calls
-    `sink(tag, key, payload)` / `sink("alive", key, is_put)` (which must only enqueue)."""
+    """Declare what the dashboard needs on `session` and pass each message on as
+    `sink(tag, key, payload)` / `sink("alive", key, is_put)`; `sink` must only enqueue.
 
-    def data(tag: str) -> Callable[[zenoh.Sample], None]:
-        def on_sample(sample: zenoh.Sample) -> None:
-            sink(tag, str(sample.key_expr), sample.payload.to_bytes())
+    States and commands — every sample of every robot — go through ring channels drained
+    by threads of ours: Zenoh's receiving thread never waits for the GIL (in the router,
+    launch's own session, that would hold up the routing to everyone) nor for a full
+    queue (a ring drops its oldest sample instead: a dashboard that falls behind misses
+    states, which it counts, and never slows the fleet). The rare control messages and
+    liveliness changes come through callbacks that only call `sink`.
+    """
 
-        return on_sample
+    def on_control(sample: zenoh.Sample) -> None:
+        sink(CONTROL, str(sample.key_expr), sample.payload.to_bytes())
 
     def on_token(sample: zenoh.Sample) -> None:
         sink("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
+    def drain(tag: str, subscriber: Any) -> None:
+        for sample in subscriber:  # ends when the subscriber is undeclared
+            sink(tag, str(sample.key_expr), sample.payload.to_bytes())
+
     entities: list[Any] = []
+    threads: list[threading.Thread] = []
     try:
         entities.append(
             session.liveliness().declare_subscriber(
                 f"{keys.prefix}/alive/**", on_token, history=True
             )
         )
-        entities.append(session.declare_subscriber(keys.control, data(CONTROL)))
-        entities.append(session.declare_subscriber(keys.robots(STATE), data(STATE)))
-        entities.append(session.declare_subscriber(keys.robots(CMD), data(CMD)))
+        entities.append(session.declare_subscriber(keys.control, on_control))
+        for tag in (STATE, CMD):
+            channel = zenoh.handlers.RingChannel(_RING)
+            subscriber = session.declare_subscriber(keys.robots(tag), channel)
+            entities.append(subscriber)
+            thread = threading.Thread(
+                target=drain, args=(tag, subscriber), name=f"dashboard {tag}", daemon=True
+            )
+            thread.start()
+            threads.append(thread)
     except BaseException:
-        Subscription(entities).close()
+        Subscription(entities, threads).close()
         raise
-    return Subscription(entities)
+    return Subscription(entities, threads)
 
 
 def connect(endpoint: str, args: argparse.Namespace, deadline: float) -> zenoh.Session:

@@ -297,6 +297,30 @@ def test_the_run_ends_after_the_stop_and_its_last_states(run5):
     assert "100%" in screen.splitlines()[1]
 
 
+def test_tokens_lost_just_before_the_stop_was_folded_are_leaving_not_dying(run5):
+    """In launch's own session the stop can reach the dashboard after the liveliness
+    losses of the processes it stopped; a real death long before the stop stays one."""
+    scenario, iterations = run5
+    clock = Clock()
+    m = monitor_for(scenario, clock)
+    fleet_up(m)
+    for it in iterations:
+        play(m, it)
+    m.feed(("alive", KEYS.alive("agent", 0), False))  # a real death ...
+    m.feed(("alive", KEYS.alive("agent", 0), True))  # ... and its restart
+    clock.advance(5.0)
+    for i in (1, 2):
+        m.feed(("alive", KEYS.alive("agent", i), False))
+    m.feed(("alive", KEYS.alive("plant"), False))
+    clock.advance(0.01)
+    m.feed(("control", KEYS.control, encode_control(0, STOP, reason="run finished")))
+    snap = m.snapshot()
+    assert [r.link for r in snap.rows] == [UP, LEFT, LEFT, UP, UP]
+    assert snap.plant == LEFT and snap.rows[0].restarts == 1
+    died = [e.text for e in snap.events if "died" in e.text]
+    assert died == ["agent 1 died (liveliness lost)"]
+
+
 def test_a_stop_without_the_last_states_ends_after_the_grace(run5):
     scenario, iterations = run5
     clock = Clock()
