@@ -293,7 +293,11 @@ def serve(args: argparse.Namespace) -> int:
         )
         return EXIT_BAD_INPUT
     robot = args.robot - 1
-    keys = Keys(args.run_id or "default")
+    try:
+        keys = Keys(args.run_id or "default")
+    except ValueError as exc:
+        print(f"python -m agents: error: --run-id: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     events = EventQueue()
     conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
     try:
@@ -332,8 +336,8 @@ def serve(args: argparse.Namespace) -> int:
             agent.status = EXIT_FAILURE
         finally:
             token.undeclare()
-            for sub in subs:
-                sub.undeclare()
+            for entity in [*subs, agent.cmd_pub, agent.plan_pub]:
+                entity.undeclare()
         log.info(
             "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
             args.robot,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from collections.abc import Sequence
 
@@ -37,6 +38,7 @@ from ildmpc.wire import (
     plan_receivers,
 )
 from orchestrator.zenoh_util import (
+    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -82,12 +84,14 @@ class PlantEmulator:
             for i in range(self.n)
         ]
         self.relay: RadioRelay | None = None
+        self.publishers: list[zenoh.Publisher] = list(self.state_pubs)
         if relay:
             radio_pubs = {
                 (i, j): session.declare_publisher(keys.radio(i, j), congestion_control=_BLOCK)
                 for j in range(self.n)
                 for i in plan_receivers(scenario, j)
             }
+            self.publishers += radio_pubs.values()
             self.relay = RadioRelay(
                 [plan_receivers(scenario, j) for j in range(self.n)],
                 lambda to, sender, payload: radio_pubs[(to, sender)].put(payload),
@@ -249,7 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def serve(args: argparse.Namespace) -> int:
     scenario = child_scenario(args)
-    keys = Keys(args.run_id or "default")
+    try:
+        keys = Keys(args.run_id or "default")
+    except ValueError as exc:
+        print(f"python -m plant: error: --run-id: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     events = EventQueue()
     conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
     try:
@@ -286,8 +294,8 @@ def serve(args: argparse.Namespace) -> int:
                 emulator.tick()
         finally:
             token.undeclare()
-            for sub in subs:
-                sub.undeclare()
+            for entity in [*subs, *emulator.publishers]:
+                entity.undeclare()
         if emulator.rejections.total:
             log.warning(
                 "rejected %d messages: %s",
