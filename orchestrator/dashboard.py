@@ -328,6 +328,7 @@ class FleetMonitor:
         self._deaths: list[tuple[tuple[str, int], Event]] = []
         self._ended_at: float | None = None
         self.q: int | None = None
+        self._shown: _Iteration | None = None  # iteration q, open or closed
 
     # ------------------------------------------------------------------ iterations
 
@@ -341,7 +342,7 @@ class FleetMonitor:
         if self.q is not None and q < self.q:
             return None  # older than the one before the current: given up already
         it = self._iterations[q] = _Iteration(q, self.n, self.samples)
-        self.q = q
+        self.q, self._shown = q, it
         if self.status == WAITING:
             self.status = RUNNING
         for r in self.robots:
@@ -356,7 +357,9 @@ class FleetMonitor:
         if it.states_left:
             self.missed += it.states_left
         self.phi[it.q] = PhiPoint(it.q, it.kind, it.controller, phi)
-        if phi is None:
+        if phi is not None:
+            it.k = self.samples
+        else:
             self._event(f"q{it.q} done; Φ unknown: {it.states_left} states not seen", WARN)
             return
         text = f"q{it.q} done: Φ {phi:.4f}"
@@ -564,24 +567,33 @@ class FleetMonitor:
 
     @property
     def ended(self) -> bool:
-        """The run is over and its last states are in (or `grace` seconds have passed)."""
+        """The run is over and nothing more is worth waiting for: after a stop, the last
+        states; after an abort, the processes' leaving; `grace` seconds at most."""
         if self.status not in ENDED or self._ended_at is None:
             return False
-        if self.status != FINISHED:
-            return True  # aborted or lost: the open iteration will not be completed
-        return not self._iterations or self.clock() - self._ended_at >= self.grace
+        if self.clock() - self._ended_at >= self.grace:
+            return True
+        if self.status == FINISHED:
+            return not self._iterations
+        links = [self.plant, *(r.link for r in self.robots)]
+        return all(link != UP for link in links)
 
     def finish(self) -> None:
-        """No more messages will come: an iteration still open ends with Φ unknown."""
+        """No more messages will come. After a stop, an iteration still open ends with Φ
+        unknown (its missing states are counted); after an abort it was cut short."""
         for it in sorted(self._iterations.values(), key=lambda it: it.q):
-            self._close(it, None)
+            if self.status == FINISHED:
+                self._close(it, None)
+            else:
+                self._iterations.pop(it.q)
+                at = "before its first state" if it.k < 0 else f"at sample {it.k}"
+                self._event(f"q{it.q} cut short {at}", WARN)
 
     def snapshot(self) -> FleetSnapshot:
-        shown = self._iterations.get(self.q) if self.q is not None else None
-        done = self.phi.get(self.q) if self.q is not None else None
-        kind = shown.kind if shown else (done.kind if done else "")
-        controller = shown.controller if shown else (done.controller if done else "")
-        k = shown.k if shown else (self.samples if done else -1)
+        shown = self._shown
+        kind = shown.kind if shown else ""
+        controller = shown.controller if shown else ""
+        k = shown.k if shown else -1
         return FleetSnapshot(
             run_id=self.run_id,
             scenario=self.scenario.name,
@@ -621,20 +633,16 @@ def _link(link: str) -> Text:
 
 
 def _status(snap: FleetSnapshot) -> Text:
+    """The run's status in a word (why it ended is in the events)."""
     styles = {WAITING: "dim", RUNNING: "green", FINISHED: "bold green"}
-    text = Text(snap.status, style=styles.get(snap.status, "bold red"))
-    if snap.status in (ABORTED, LOST) and snap.reason:
-        text.append(f": {snap.reason}", style="red")
-    return text
+    return Text(snap.status, style=styles.get(snap.status, "bold red"))
 
 
 def _header(snap: FleetSnapshot) -> list[RenderableType]:
     title = Table.grid(expand=True, padding=(0, 1))
     title.add_column(no_wrap=True, overflow="ellipsis", ratio=1)
     title.add_column(no_wrap=True, justify="right")
-    left = Text.assemble(
-        (snap.scenario, "bold"), f" · {snap.robots} robots · controller {snap.controller}"
-    )
+    left = Text.assemble((snap.scenario, "bold"), f" · {snap.robots} robots · {snap.controller}")
     right = Text(f"run {snap.run_id}  " if snap.run_id else "", style="dim")
     if snap.plant == DEAD:
         right.append("plant DEAD  ", style="bold red")
@@ -819,7 +827,7 @@ class _Bottom:
         width = options.max_width
         left_w = max(min(width // 2, 48), 24)
         grid = Table.grid(padding=(0, 2))
-        grid.add_column(width=left_w, no_wrap=True)
+        grid.add_column(width=left_w, min_width=left_w, no_wrap=True)
         grid.add_column(ratio=1, no_wrap=True)
         left, right = _phi_chart(self.snap, left_w), _events(self.snap)
         for a, b in zip(_pad(left), _pad(right), strict=True):

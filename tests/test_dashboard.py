@@ -340,18 +340,33 @@ def test_a_stop_without_the_last_states_ends_after_the_grace(run5):
 
 def test_abort_and_a_vanished_orchestrator_are_failures(run5):
     scenario, iterations = run5
-    m = monitor_for(scenario)
+    clock = Clock()
+    m = monitor_for(scenario, clock, grace=2.0)
     fleet_up(m)
     play(m, iterations[0], upto=3)
+    m.feed(("alive", KEYS.alive("agent", 2), False))
     m.feed(("control", KEYS.control, encode_control(0, ABORT, reason="agent 3 died")))
-    assert m.status == ABORTED and m.ended
-    assert "aborted: abort: agent 3 died" in text(m.snapshot()).splitlines()[0]
+    assert m.status == ABORTED
+    assert not m.ended  # the others are still leaving: their rows should say so
+    for i in (0, 1, 3, 4):
+        m.feed(("alive", KEYS.alive("agent", i), False))
+    m.feed(("alive", KEYS.alive("plant"), False))
+    assert m.ended
+    m.finish()
+    snap = m.snapshot()
+    assert [r.link for r in snap.rows] == [LEFT, LEFT, DEAD, LEFT, LEFT]
+    assert snap.phi == () and snap.missed == 0  # cut short: no Φ, nothing "missed"
+    screen = text(snap)
+    assert "aborted" in screen.splitlines()[0] and "abort: agent 3 died" in screen
+    assert "sample 3/12" in screen and "q0 cut short at sample 3" in screen
 
-    m = monitor_for(scenario)
+    m = monitor_for(scenario, clock, grace=2.0)
     fleet_up(m)
     play(m, iterations[0], upto=3)
     m.feed(("alive", KEYS.alive("orchestrator"), False))
-    assert m.status == LOST and m.ended
+    assert m.status == LOST and not m.ended
+    clock.advance(2.0)
+    assert m.ended
 
 
 def test_the_orchestrators_phi_is_authoritative(run5):

@@ -197,7 +197,7 @@ def test_watch_shows_a_live_run_and_exits_when_it_stops(tmp_path):
     # At the end: the whole dashboard on the screen (nothing scrolled off), every robot
     # at the last sample, Φ of the last iteration as the run's summary has it.
     lines = final.splitlines()
-    assert lines[0].startswith("lane-change · 5 robots · controller ildmpc"), final
+    assert lines[0].startswith("lane-change · 5 robots · ildmpc"), final
     assert "finished" in lines[0]
     assert "iteration 3/3 (q=2, learning, ildmpc) · sample 30/30" in final
     rows = robot_rows(final)
