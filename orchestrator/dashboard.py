@@ -30,7 +30,7 @@ How `launch` shows it in-process (stdout a terminal, no `--no-dashboard`)::
             controller=config.controller,
             iterations=config.iterations,
         )
-        dash = Dashboard(monitor, console)
+        dash = Dashboard(monitor, console, footer="Ctrl-C stops the run")
     subscription = None
 
     def ready(endpoint: str) -> None:
@@ -467,7 +467,7 @@ class FleetMonitor:
                 self._end(LOST, "the orchestrator left without a stop", ERROR)
         if not self._fleet_up_told and self.plant == UP and all(r.link == UP for r in self.robots):
             self._fleet_up_told = True
-            self._event(f"fleet alive: plant and {self.n} agents")
+            self._event(f"fleet up: plant and {self.n} agents")
 
     def _link(self, who: tuple[str, int], link: str, alive: bool, over: bool) -> str:
         name = f"agent {who[1]}" if who[0] == "agent" else who[0]
@@ -714,7 +714,7 @@ def _robots(snap: FleetSnapshot, room: int | None) -> list[RenderableType]:
     )
     for name in ("robot", "link", "k"):
         table.add_column(name, justify="right" if name != "link" else "left", no_wrap=True)
-    for name in ("‖X‖", "coupling", "solve ms", "p99 ms", "lost", "rej", "fail", "restarts"):
+    for name in ("‖X‖", "ρ coupling", "solve ms", "p99 ms", "lost", "rej", "fail", "restarts"):
         table.add_column(name, justify="right", no_wrap=True)
     shown, hidden = _fit_rows(snap.rows, room)
     for r in shown:
@@ -839,13 +839,16 @@ def _pad(lines: list[Text]) -> list[Text]:
     return (lines + [Text("")] * _BOTTOM_LINES)[:_BOTTOM_LINES]
 
 
-def render(snapshot: FleetSnapshot, *, height: int | None = None) -> RenderableType:
+def render(
+    snapshot: FleetSnapshot, *, height: int | None = None, footer: str = ""
+) -> RenderableType:
     """The dashboard of `snapshot`; with `height`, at most that many lines (rows collapse
-    to the worst robots and a "+N more" line; below ~12 lines the Φ and events go)."""
+    to the worst robots and a "+N more" line; below ~12 lines the Φ and events go). A
+    `footer` is one dim line at the bottom (e.g. what Ctrl-C does)."""
     room: int | None = None
     bottom = True
     if height is not None:
-        fixed = _HEADER_LINES + _TABLE_HEAD_LINES
+        fixed = _HEADER_LINES + _TABLE_HEAD_LINES + (1 if footer else 0)
         room = height - fixed - _BOTTOM_LINES
         if room < min(snapshot.robots, 2):
             bottom, room = False, height - fixed
@@ -853,6 +856,8 @@ def render(snapshot: FleetSnapshot, *, height: int | None = None) -> RenderableT
     parts: list[RenderableType] = [*_header(snapshot), *_robots(snapshot, room)]
     if bottom:
         parts.append(_Bottom(snapshot))
+    if footer:
+        parts.append(Text(footer, style="dim", no_wrap=True, overflow="ellipsis"))
     return Group(*parts)
 
 
@@ -873,12 +878,14 @@ class Dashboard:
         console: Console | None = None,
         *,
         refresh_per_second: float = 4.0,
+        footer: str = "",
     ) -> None:
         from rich import get_console
 
         self.monitor = monitor
         self.console = console if console is not None else get_console()
         self.refresh_per_second = refresh_per_second
+        self.footer = footer  # shown while live, not on the last frame
         self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._live: Live | None = None
@@ -914,7 +921,8 @@ class Dashboard:
     def _renderable(self) -> RenderableType:
         snap = self.snapshot()
         height = self.console.size.height if self.console.is_terminal else None
-        return render(snap, height=height)
+        footer = self.footer if self._live is not None else ""
+        return render(snap, height=height, footer=footer)
 
     def wait(self, timeout: float) -> bool:
         """Fold what has arrived until the run ends (True) or `timeout` s pass (False)."""
@@ -954,6 +962,8 @@ class Dashboard:
         if self._live is not None:
             live, self._live = self._live, None
             live.stop()
+            if not self.console.is_terminal:
+                self.console.line()  # a file gets the last frame only, and no newline after it
 
     def __enter__(self) -> Dashboard:
         return self.start()

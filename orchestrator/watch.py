@@ -243,7 +243,12 @@ def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> in
         monitor = FleetMonitor(
             scenario, run_id=run_id, controller=args.controller, iterations=args.iterations
         )
-        dash = Dashboard(monitor, console, refresh_per_second=args.refresh)
+        dash = Dashboard(
+            monitor,
+            console,
+            refresh_per_second=args.refresh,
+            footer="watching read-only · Ctrl-C detaches (the run goes on)",
+        )
         subscription = subscribe(session, Keys(run_id), dash.put)
         try:
             with dash:

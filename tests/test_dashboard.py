@@ -81,9 +81,11 @@ def monitor_for(scenario: Scenario, clock: Clock | None = None, **kw) -> FleetMo
     )
 
 
-def text(snapshot: FleetSnapshot, *, width: int = 100, height: int | None = None) -> str:
+def text(
+    snapshot: FleetSnapshot, *, width: int = 100, height: int | None = None, footer: str = ""
+) -> str:
     console = Console(record=True, width=width, color_system=None)
-    console.print(render(snapshot, height=height))
+    console.print(render(snapshot, height=height, footer=footer))
     return console.export_text()
 
 
@@ -410,9 +412,10 @@ def busy_twelve(run12) -> FleetMonitor:
 @pytest.mark.parametrize("height", [24, 20, 14])
 def test_twelve_robots_fit_an_80_by_24_terminal(run12, height):
     m = busy_twelve(run12)
-    screen = text(m.snapshot(), width=80, height=height)
+    screen = text(m.snapshot(), width=80, height=height, footer="Ctrl-C detaches")
     lines = screen.rstrip("\n").splitlines()
     assert len(lines) <= height
+    assert lines[-1].strip() == "Ctrl-C detaches"
     assert max(len(line) for line in lines) <= 80
     assert row_of(screen, 7)[1] == "DEAD"  # the worst robots are never the hidden ones
     assert row_of(screen, 9)[7] == "6"
@@ -496,6 +499,7 @@ def test_the_live_dashboard_folds_events_from_other_threads(run5):
     dash.iteration_finished(iterations[-1])  # after stop: folded once more, harmless
     assert dash.snapshot().status == FINISHED
     final = console.export_text()  # the last frame, printed when the display stopped
+    assert final.endswith("\n") and not final.endswith("\n\n\n")
     assert "finished" in final
     assert f"Φ₂ = {iterations[-1].phi:.4f}" in final
     assert all(row_of(final, i + 1)[1] == "up" for i in range(scenario.n))
