@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from ildmpc.memory import StoredIteration
 from ildmpc.model import LinearModel, nominal_model, uncertain_matrices
@@ -57,6 +56,8 @@ def identify_uncertainty(
     dx_next = np.concatenate([s.x[1:] - ref.x[1:] for s in stored[1:]])
     if np.linalg.norm(du_now) < MIN_EXCITATION:
         return Identification(previous, False, float("nan"), len(stored) - 1)
+    # Imported here: scipy.optimize is a quarter of a second of every agent's start-up.
+    from scipy.optimize import least_squares
 
     def residuals(lam: FloatArray) -> FloatArray:
         a, b = uncertain_matrices(robot.v_ref, robot.w_ref, dt, lam)

@@ -8,6 +8,7 @@ line on stderr with exit status 2.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
@@ -32,27 +33,32 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
-def _commands() -> list:
-    from orchestrator import compare, simulate
+COMMANDS = ("simulate", "compare", "launch", "experiment", "report", "watch", "resume")
 
-    modules = [simulate, compare]
-    for optional in ("launch", "experiment", "report", "watch", "resume"):
+
+def _command_modules(only: str | None = None) -> list:
+    """The command modules, or just the one asked for: importing every command pulls in
+    matplotlib, the solvers and Zenoh, a second of start-up that `launch` need not pay."""
+    names = [only] if only in COMMANDS else list(COMMANDS)
+    modules = []
+    for name in names:
         try:
-            modules.append(__import__(f"orchestrator.{optional}", fromlist=["run"]))
+            modules.append(importlib.import_module(f"orchestrator.{name}"))
         except ModuleNotFoundError as exc:
-            if exc.name != f"orchestrator.{optional}":
+            if exc.name != f"orchestrator.{name}":
                 raise
     return modules
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="python -m orchestrator",
         description="Iterative learning distributed MPC for robot formations.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    for module in _commands():
+    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    for module in _command_modules(words[0] if words else None):
         module.add_parser(sub)
     return parser
 
@@ -67,7 +73,7 @@ def configure_logging(verbosity: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
     try:
