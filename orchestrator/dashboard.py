@@ -750,8 +750,7 @@ def _phi_chart(snap: FleetSnapshot, width: int) -> list[Text]:
     last = next(p for p in reversed(points) if p.phi is not None)
     title.append(f"  Φ{_sub(last.q)} = {last.phi:.4f}")
     lines = [title]
-    hi, lo = max(known), min(known)
-    lo = 0.0 if hi == lo else max(lo - 0.25 * (hi - lo), 0.0)
+    lo, hi = _chart_range(points)
     levels = _CHART_ROWS * 8
     heights = [
         None if p.phi is None else max(1, round((p.phi - lo) / ((hi - lo) or 1.0) * levels))
@@ -763,6 +762,8 @@ def _phi_chart(snap: FleetSnapshot, width: int) -> list[Text]:
         for p, h in zip(points, heights, strict=True):
             if h is None:
                 cell = " ?" if row == 0 else "  "
+            elif h > levels and row == _CHART_ROWS - 1:
+                cell = "↑↑"  # above the top of the chart
             else:
                 cell = _BARS[min(max(h - row * 8, 0), 8)] * 2
             line.append(cell + " ", style="cyan" if p.kind == LEARNING else "blue")
@@ -773,17 +774,41 @@ def _phi_chart(snap: FleetSnapshot, width: int) -> list[Text]:
     lines.append(axis)
     summary = Text(no_wrap=True, overflow="ellipsis")
     change, gain = snap.last_change(), snap.learning_gain()
-    if change is not None:
-        summary.append(f"{_pct(change)} vs q{_previous_q(snap, last.q)}", style=_good(change))
+    before = _previous(snap, last.q)
+    best = min((p for p in snap.phi if p.kind == INITIAL and p.phi is not None),
+               key=lambda p: p.phi, default=None)  # fmt: skip
+    if change is not None and before is not None:
+        summary.append(f"{_pct(change)} vs q{before.q}", style=_good(change))
+        if gain is not None and best is not None and best.q == before.q:
+            summary.append(" (best initial)")
+            gain = None
     if gain is not None:
-        summary.append(", " if change is not None else "")
-        summary.append(f"learning {_pct(gain)}", style=_good(gain))
+        summary.append(" · " if change is not None else "")
+        summary.append(f"{_pct(gain)} vs best initial", style=_good(gain))
     lines.append(summary)
     return lines
 
 
-def _previous_q(snap: FleetSnapshot, q: int) -> int:
-    return max(p.q for p in snap.phi if p.phi is not None and p.q < q)
+def _chart_range(points: list[PhiPoint]) -> tuple[float, float]:
+    """The Φ at the chart's bottom and top. Once learning has begun the top is the best
+    initial run's Φ (what learning must beat), so that learning's steps show; an initial
+    run above it is drawn to the top with ↑↑. The bottom sits a quarter of the range
+    below the smallest Φ, so the smallest bar is still a bar."""
+    known = [p.phi for p in points if p.phi is not None]
+    initial = [p.phi for p in points if p.kind == INITIAL and p.phi is not None]
+    learned = [p.phi for p in points if p.kind == LEARNING and p.phi is not None]
+    hi = max(min(initial), *learned) if initial and learned else max(known)
+    lo = min(known)
+    if hi <= lo:
+        return 0.0, max(hi, lo) or 1.0
+    return max(lo - 0.25 * (hi - lo), 0.0), hi
+
+
+def _previous(snap: FleetSnapshot, q: int) -> PhiPoint | None:
+    """The newest iteration before q with a known Φ."""
+    return max(
+        (p for p in snap.phi if p.phi is not None and p.q < q), key=lambda p: p.q, default=None
+    )
 
 
 def _pct(change: float) -> str:
@@ -826,7 +851,7 @@ class _Bottom:
     def __rich_console__(self, console: Console, options: Any) -> Iterable[RenderableType]:
         width = options.max_width
         left_w = max(min(width // 2, 48), 24)
-        grid = Table.grid(padding=(0, 2))
+        grid = Table.grid(padding=(0, 2), expand=True)
         grid.add_column(width=left_w, min_width=left_w, no_wrap=True)
         grid.add_column(ratio=1, no_wrap=True)
         left, right = _phi_chart(self.snap, left_w), _events(self.snap)

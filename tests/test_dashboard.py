@@ -454,9 +454,21 @@ def test_phi_chart_shows_each_iteration_and_the_relative_change(run5):
     screen = text(m.snapshot())
     axis = next(line for line in screen.splitlines() if line.strip().startswith("q "))
     assert axis.split()[1:4] == ["0", "1", "2"]
-    change = iterations[2].phi / iterations[1].phi - 1
-    assert f"{change:+.2%}".replace("-", "−") + " vs q1" in screen
-    assert f"{iterations[0].phi:.5g}┤" in screen  # the chart's top is the largest Φ
+    phi = [it.phi for it in iterations]
+    assert phi[0] > phi[1] > phi[2]  # the two DMPC runs, then one learning iteration
+    change = phi[2] / phi[1] - 1
+    assert f"{change:+.2%}".replace("-", "−") + " vs q1 (best initial)" in screen
+    # Once learning has begun the chart's top is the best initial Φ (what learning must
+    # beat); the worse initial run above it reaches the top with ↑↑.
+    chart = [line for line in screen.splitlines() if "┤" in line]
+    assert len(chart) == 3
+    top, bottom = chart[0].split("┤")[0].strip(), chart[-1].split("┤")[0].strip()
+    assert top == f"{phi[1]:.5g}" and float(bottom) < phi[2]
+    top_row = [chart[0].split("┤")[1][3 * c : 3 * c + 2] for c in range(3)]
+    bottom_row = [chart[-1].split("┤")[1][3 * c : 3 * c + 2] for c in range(3)]
+    assert top_row == ["↑↑", "██", "  "]
+    # The smallest Φ sits a fifth of the way up: round(24 levels / 5) = 5 eighths of a row.
+    assert bottom_row == ["██", "██", "▅▅"]
 
 
 def test_an_empty_dashboard_renders(run5):
