@@ -79,5 +79,5 @@ def test_overshoot_and_settling_time_on_a_known_response() -> None:
     assert overshoot(x) == pytest.approx(expected, rel=1e-12)
     settle = settling_time(x, 0.1)
     norms = np.max(np.abs(x), axis=1)
-    assert np.all(norms[int(round(settle / 0.1)) :] <= 0.1 * norms[0])
-    assert norms[int(round(settle / 0.1)) - 1] > 0.1 * norms[0]
+    assert np.all(norms[round(settle / 0.1) :] <= 0.1 * norms[0])
+    assert norms[round(settle / 0.1) - 1] > 0.1 * norms[0]
