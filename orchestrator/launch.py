@@ -17,8 +17,10 @@ from ildmpc.summary import run_summary
 from orchestrator.cli import BadInput
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.options import add_scenario_options, default_out, positive_int
-from orchestrator.simulate import phi_table, write_summary
+from orchestrator.dashboard import Dashboard, FleetMonitor
+from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
+from orchestrator.watch import subscribe
 from orchestrator.zenoh_util import (
     EXIT_FAILURE,
     EXIT_OK,
@@ -60,8 +62,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--relay", action="store_true", help="carry plans over the plant's radio relay")
     p.add_argument(
-        "--no-dashboard", action="store_true", help="no live dashboard (the default for now)"
+        "--no-dashboard",
+        action="store_true",
+        help="no live dashboard (it is shown only when stdout is a terminal anyway)",
     )
+    add_report_option(p)
     p.add_argument(
         "--plan-timeout",
         type=positive_seconds,
@@ -128,11 +133,29 @@ def run(args: argparse.Namespace) -> int:
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
 
+    dash: Dashboard | None = None
+    if console.is_terminal and not args.no_dashboard:
+        monitor = FleetMonitor(
+            scenario,
+            run_id=config.run_id,
+            controller=config.controller,
+            iterations=config.iterations,
+        )
+        dash = Dashboard(monitor, console, footer="Ctrl-C stops the run")
+    subscription = None
+
     def ready(endpoint: str) -> None:
+        nonlocal subscription
         console.print(f"router: {endpoint} (run id {config.run_id})")
+        if dash is not None:  # the fleet's own session is open now; the dashboard only listens
+            subscription = subscribe(fleet.session, fleet.keys, dash.put)
+            dash.start()
 
     def progress(it: Iteration) -> None:
-        console.print(f"  iteration {it.q} ({it.kind}, {it.controller}): Φ = {it.phi:.6f}")
+        if dash is not None:
+            dash.iteration_finished(it)  # the orchestrator's Φ, authoritative
+        else:
+            console.print(f"  iteration {it.q} ({it.kind}, {it.controller}): Φ = {it.phi:.6f}")
 
     try:
         store = IterationStore(out / "memory.sqlite")
@@ -154,7 +177,13 @@ def run(args: argparse.Namespace) -> int:
         )
         fleet = Fleet(config, store)
         try:
-            result = fleet.run(on_ready=ready, on_iteration=progress)
+            try:
+                result = fleet.run(on_ready=ready, on_iteration=progress)
+            finally:
+                if dash is not None:
+                    dash.stop()  # leaves the last frame on the screen
+                if subscription is not None:
+                    subscription.close()
         except ListenError as exc:
             raise BadInput(f"--listen: {exc}") from None
         except FleetFailure as exc:
@@ -191,4 +220,5 @@ def run(args: argparse.Namespace) -> int:
         f"converged: {result.converged}"
     )
     console.print(f"summary: {path}")
+    finish(console, out, make_report=args.report)
     return EXIT_OK
