@@ -15,9 +15,9 @@ from rich.console import Console
 from ildmpc.memory import Iteration
 from ildmpc.summary import run_summary
 from orchestrator.cli import BadInput
+from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.options import add_scenario_options, default_out, positive_int
-from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
 from orchestrator.watch import subscribe
