@@ -5,7 +5,9 @@ speeds, C, D, λ and disturbance — and is then placed: on a path parameterised
 (lane change, line) the robots are spaced along the path as the scenario spaces them; on
 circles each robot gets the next concentric radius, with v_r = r ω_r. The graph is a ring
 (each robot uses both ring neighbours) plus chords i → i+2 for every third robot, and the
-desired differences are the initial ones.
+desired differences are the initial ones. Other graphs: a plain ring, or a random geometric
+graph (robots dropped on the unit square by a seeded generator, joined when closer than the
+smallest radius that connects them all).
 """
 
 from __future__ import annotations
@@ -16,11 +18,19 @@ import numpy as np
 
 from ildmpc.scenario import Scenario, ScenarioError
 
+GRAPHS = ("chords", "ring", "random-geometric")
 
-def ring_with_chords(n: int) -> np.ndarray:
+
+def ring(n: int) -> np.ndarray:
     adj = np.zeros((n, n), dtype=np.int64)
     for i in range(n):
         adj[i, (i + 1) % n] = adj[(i + 1) % n, i] = 1
+    np.fill_diagonal(adj, 0)
+    return adj
+
+
+def ring_with_chords(n: int) -> np.ndarray:
+    adj = ring(n)
     if n > 4:
         for i in range(0, n, 3):
             adj[i, (i + 2) % n] = 1
@@ -28,11 +38,51 @@ def ring_with_chords(n: int) -> np.ndarray:
     return adj
 
 
-def scale_formation(scenario: Scenario, n: int) -> Scenario:
-    """The scenario's formation rebuilt with n robots (n ≥ 2)."""
+def _connected(adj: np.ndarray) -> bool:
+    seen, frontier = {0}, [0]
+    while frontier:
+        i = frontier.pop()
+        for j in np.flatnonzero(adj[i] | adj[:, i]):
+            if int(j) not in seen:
+                seen.add(int(j))
+                frontier.append(int(j))
+    return len(seen) == len(adj)
+
+
+def random_geometric(n: int, seed: int) -> np.ndarray:
+    """Undirected unit-square geometric graph at the smallest connecting radius."""
+    points = np.random.default_rng(seed).uniform(size=(n, 2))
+    distance = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
+    for radius in np.unique(distance[np.triu_indices(n, 1)]):
+        adj = (distance <= radius).astype(np.int64)
+        np.fill_diagonal(adj, 0)
+        if _connected(adj):
+            return adj
+    raise AssertionError("a complete graph is connected")  # pragma: no cover
+
+
+def make_graph(kind: str, n: int, seed: int = 0) -> np.ndarray:
+    if kind == "ring":
+        return ring(n)
+    if kind == "chords":
+        return ring_with_chords(n)
+    if kind == "random-geometric":
+        return random_geometric(n, seed)
+    raise ValueError(f"graph must be one of {', '.join(GRAPHS)}, got {kind!r}")
+
+
+def scale_formation(
+    scenario: Scenario, n: int, *, graph: str | None = None, seed: int = 0
+) -> Scenario:
+    """The scenario's formation rebuilt with n robots (n ≥ 2) on the given graph.
+
+    With no graph given and n equal to the scenario's, the scenario itself is returned.
+    """
     if n < 2:
         raise ScenarioError(scenario.source, "robots", f"a formation needs ≥ 2 robots, got {n}")
-    if n == scenario.n:
+    if graph is not None and graph not in GRAPHS:
+        raise ScenarioError(scenario.source, "graph", f"must be one of {', '.join(GRAPHS)}")
+    if n == scenario.n and graph is None:
         return scenario
     base = scenario.robots
     rho0 = np.array([r.rho0 for r in base])
@@ -49,12 +99,12 @@ def scale_formation(scenario: Scenario, n: int) -> Scenario:
         else:
             robot = replace(robot, rho0=float(rho0.min() + i * spacing))
         robots.append(robot)
-    adjacency = ring_with_chords(n)
+    adjacency = make_graph(graph or "chords", n, seed)
     start = np.array([r.rho0 for r in robots])
     rho_ref = (start[:, None] - start[None, :]) * adjacency
     return replace(
         scenario,
-        name=f"{scenario.name}-{n}",
+        name=f"{scenario.name}-{n}" + (f"-{graph}" if graph else ""),
         source=f"{scenario.source} (scaled to {n} robots)",
         robots=tuple(robots),
         adjacency=adjacency,

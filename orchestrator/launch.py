@@ -17,7 +17,7 @@ from ildmpc.summary import run_summary
 from orchestrator.cli import BadInput
 from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.options import add_scenario_options, default_out, positive_int
+from orchestrator.options import add_scenario_options, default_out
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
 from orchestrator.watch import subscribe
@@ -51,12 +51,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     add_scenario_options(p)
     add_zenoh_arguments(p, router=True)
-    p.add_argument(
-        "--samples",
-        type=positive_int,
-        default=None,
-        help="samples per iteration T (default: the scenario's)",
-    )
     p.add_argument(
         "--realtime", action="store_true", help="pace the plant at Δt of wall-clock time"
     )
@@ -168,7 +162,13 @@ def run(args: argparse.Namespace) -> int:
                 "choose another --out"
             )
         store.set_meta(
-            **scenario_meta(args.scenario, robots=scenario.n, nominal=args.nominal),
+            **scenario_meta(
+                args.scenario,
+                robots=scenario.n,
+                nominal=args.nominal,
+                graph=args.graph,
+                graph_seed=args.graph_seed,
+            ),
             samples=scenario.samples,
             controller=config.controller,
             iterations=config.iterations,

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
-from ildmpc.formation import scale_formation
+from ildmpc.formation import GRAPHS, scale_formation
 from ildmpc.iteration import CONTROLLERS
-from ildmpc.scenario import Scenario, load_scenario
+from ildmpc.scenario import Scenario, ScenarioError, load_scenario
 
 DEFAULT_SCENARIO = "lane-change"
 
@@ -43,6 +44,21 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
         help="build a formation of N robots of the scenario's kind",
     )
     parser.add_argument(
+        "--graph",
+        choices=GRAPHS,
+        default=None,
+        help="the generated formation's graph (default: ring with chords)",
+    )
+    parser.add_argument(
+        "--graph-seed", type=int, default=0, help="seed of a random-geometric graph"
+    )
+    parser.add_argument(
+        "--samples",
+        type=positive_int,
+        default=None,
+        help="samples per iteration T, for short runs (default: the scenario's)",
+    )
+    parser.add_argument(
         "--nominal", action="store_true", help="switch uncertainty and disturbance off"
     )
     parser.add_argument("--out", type=Path, default=None, help="run directory")
@@ -50,11 +66,28 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario)
-    if args.robots is not None:
-        scenario = scale_formation(scenario, args.robots)
+    graph = getattr(args, "graph", None)
+    if args.robots is not None or graph is not None:
+        scenario = scale_formation(
+            scenario, args.robots or scenario.n, graph=graph, seed=getattr(args, "graph_seed", 0)
+        )
+    scenario = shorten(scenario, getattr(args, "samples", None))
     if args.nominal:
         scenario = scenario.nominal()
     return scenario
+
+
+def shorten(scenario: Scenario, samples: int | None) -> Scenario:
+    """The scenario with T = samples (for short runs), checked like the file's T."""
+    if samples is None or samples == scenario.samples:
+        return scenario
+    if samples < max(2, scenario.horizon):
+        raise ScenarioError(
+            scenario.source,
+            "samples",
+            f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
+        )
+    return replace(scenario, samples=samples)
 
 
 def default_out(command: str, scenario: Scenario) -> Path:

@@ -44,7 +44,13 @@ def run_meta(
     """What the store keeps about a run: enough for `report` to rebuild its scenario."""
     return {
         "scenario": scenario.name,
-        **scenario_meta(args.scenario, robots=scenario.n, nominal=bool(args.nominal)),
+        **scenario_meta(
+            args.scenario,
+            robots=scenario.n,
+            nominal=bool(args.nominal),
+            graph=args.graph,
+            graph_seed=args.graph_seed,
+        ),
         "controller": controller,
         "mode": mode,
         "iterations": args.iterations,

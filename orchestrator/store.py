@@ -382,7 +382,14 @@ def open_run_store(run_dir: Path, *, readonly: bool = False) -> IterationStore:
 # --------------------------------------------------------------------------- run metadata
 
 
-def scenario_meta(name_or_file: str, *, robots: int, nominal: bool) -> dict[str, Any]:
+def scenario_meta(
+    name_or_file: str,
+    *,
+    robots: int,
+    nominal: bool,
+    graph: str | None = None,
+    graph_seed: int = 0,
+) -> dict[str, Any]:
     """The meta keys from which `scenario_from_meta` rebuilds a run's scenario.
 
     `scenario_source` is the scenario file's absolute path, `scenario_arg` what the user
@@ -396,6 +403,8 @@ def scenario_meta(name_or_file: str, *, robots: int, nominal: bool) -> dict[str,
         "scenario_arg": name_or_file,
         "robots": int(robots),
         "nominal": bool(nominal),
+        "graph": graph,
+        "graph_seed": int(graph_seed),
     }
 
 
@@ -418,7 +427,10 @@ def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario
     robots = meta.get("robots", scenario.n)
     if isinstance(robots, bool) or not isinstance(robots, int):
         raise StoreError(f"{where}: robots: must be a whole number, got {robots!r}")
-    scenario = scale_formation(scenario, robots)
+    graph = meta.get("graph")
+    if graph is not None and not isinstance(graph, str):
+        raise StoreError(f"{where}: graph: must be a graph name, got {graph!r}")
+    scenario = scale_formation(scenario, robots, graph=graph, seed=int(meta.get("graph_seed", 0)))
     if meta.get("nominal"):
         scenario = scenario.nominal()
     return scenario

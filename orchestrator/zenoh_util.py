@@ -18,13 +18,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from pathlib import Path
 from types import FrameType
 from typing import Any, NoReturn
 
 import zenoh
 
+from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
 from orchestrator.options import positive_int, scenario_from_args
 
@@ -209,25 +209,14 @@ def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     """The scenario options a child gets from the orchestrator, so both build the same one."""
     parser.add_argument("--scenario", required=True, help="a built-in name or a TOML file")
     parser.add_argument("--robots", type=positive_int, default=None)
+    parser.add_argument("--graph", choices=GRAPHS, default=None)
+    parser.add_argument("--graph-seed", type=int, default=0)
     parser.add_argument("--nominal", action="store_true")
     parser.add_argument("--samples", type=positive_int, default=None)
 
 
-def shorten(scenario: Scenario, samples: int | None) -> Scenario:
-    """The scenario with T = samples (for short runs), checked like the file's T."""
-    if samples is None or samples == scenario.samples:
-        return scenario
-    if samples < max(2, scenario.horizon):
-        raise ScenarioError(
-            scenario.source,
-            "samples",
-            f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
-        )
-    return replace(scenario, samples=samples)
-
-
 def child_scenario(args: argparse.Namespace) -> Scenario:
-    return shorten(scenario_from_args(args), args.samples)
+    return scenario_from_args(args)
 
 
 def child_scenario_argv(args: argparse.Namespace) -> list[str]:
@@ -238,6 +227,8 @@ def child_scenario_argv(args: argparse.Namespace) -> list[str]:
     argv = ["--scenario", name]
     if args.robots is not None:
         argv += ["--robots", str(args.robots)]
+    if getattr(args, "graph", None) is not None:
+        argv += ["--graph", args.graph, "--graph-seed", str(args.graph_seed)]
     if args.nominal:
         argv.append("--nominal")
     if getattr(args, "samples", None) is not None:

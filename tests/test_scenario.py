@@ -122,3 +122,20 @@ def test_scaled_formation_is_a_valid_connected_scenario() -> None:
     lane = scale_formation(load_scenario("lane-change"), 7)
     rho0 = [r.rho0 for r in lane.robots]
     np.testing.assert_allclose(lane.rho_ref, (np.subtract.outer(rho0, rho0)) * lane.adjacency)
+
+
+def test_generated_graphs() -> None:
+    from ildmpc.formation import make_graph
+
+    ring = make_graph("ring", 6)
+    assert ring.sum() == 12 and np.array_equal(ring, ring.T)
+    chords = make_graph("chords", 9)
+    assert chords.sum() > make_graph("ring", 9).sum()
+    geo = make_graph("random-geometric", 10, seed=4)
+    assert np.array_equal(geo, geo.T) and np.all(np.diag(geo) == 0)
+    assert np.array_equal(geo, make_graph("random-geometric", 10, seed=4))
+    assert not np.array_equal(geo, make_graph("random-geometric", 10, seed=5))
+    s = scale_formation(load_scenario("line"), 10, graph="random-geometric", seed=4)
+    assert all(s.adjacency[i].any() for i in range(10))
+    with pytest.raises(ScenarioError, match="graph"):
+        scale_formation(load_scenario("line"), 10, graph="star")
