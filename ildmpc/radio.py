@@ -1,0 +1,512 @@
+"""The emulated radio: per-link impairment models, their seeded draws, the medium that
+holds messages in flight, and the estimate a robot acts on when its own state is lost.
+
+Pure (no Zenoh): the plant emulator's relay (plant/) applies these, the agents use
+`OwnState`, and the tests check the models on long seeded sequences.
+
+**Links.** A link is (kind, sender, receiver), robots 0-based and `PLANT` (−1) for the
+plant: a plan link j → i (`PLANS`, robot j's plans for robot i), a state link plant → i
+(`STATES`) and a command link i → plant (`COMMANDS`). Each link has a `LinkModel`: a fixed
+latency, a jitter (uniform in [0, jitter], added to the latency), and a loss process —
+Bernoulli (independent losses with probability `loss`) or, when `burst` is given, the
+Gilbert model of Gilbert–Elliott loss: a two-state Markov chain, every message sent in
+the bad state is lost and none in the good one, with stationary loss probability `loss`
+and mean burst length `burst` (messages): P(bad → good) = 1/burst,
+P(good → bad) = loss / (burst (1 − loss)).
+
+**Time.** In lockstep the medium counts in samples: a latency of ℓ ms is
+⌈ℓ / (Δt·1000)⌉ samples and the jitter ⌈jitter / (Δt·1000)⌉ samples at most (a whole
+number drawn uniformly from 0 … that), so that a run is reproducible; in real time it
+counts in seconds. A message sent in sample slot s with delay d is delivered in slot s + d.
+
+**Determinism.** The fate of every message is a function of (seed, link, iteration q, the
+message's index on the link) only: each link draws its whole iteration's sequence from its
+own generator, seeded from (seed, kind, sender, receiver, q). The order in which a process
+happens to handle messages of different links cannot change any fate. Losses and delays
+come from separate streams, so one seed loses the same messages whatever the latency.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ildmpc.model import nominal_model
+from ildmpc.scenario import Scenario, ScenarioError
+
+FloatArray = NDArray[np.float64]
+
+PLANS, STATES, COMMANDS = "plans", "states", "commands"
+KINDS = (PLANS, STATES, COMMANDS)
+PLANT = -1  # the plant's end of a state or command link
+_KIND_ID = {PLANS: 1, STATES: 2, COMMANDS: 3}
+# The counters the medium keeps, per robot: plans into it, states to it, commands from it.
+COUNTERS = tuple(f"{kind}_{what}" for kind in KINDS for what in ("lost", "late"))
+
+LinkKey = tuple[str, int, int]  # (kind, sender, receiver)
+
+
+# --------------------------------------------------------------------------- link models
+
+
+class LinkModelError(ValueError):
+    """An impossible link model: `field` and `problem` say what is wrong."""
+
+    def __init__(self, field_name: str, problem: str) -> None:
+        self.field_name, self.problem = field_name, problem
+        super().__init__(f"{field_name}: {problem}")
+
+
+@dataclass(frozen=True)
+class LinkModel:
+    """One link's impairments (all zero: a perfect link)."""
+
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0  # probability that a message is lost (stationary, for Gilbert–Elliott)
+    burst: float | None = None  # mean burst length in messages; None: Bernoulli loss
+
+    def __post_init__(self) -> None:
+        problem = self.problem()
+        if problem is not None:
+            raise LinkModelError(*problem)
+
+    def problem(self) -> tuple[str, str] | None:
+        """(field, what is wrong) for an impossible model, or None."""
+        for name in ("latency_ms", "jitter_ms", "loss"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                return name, f"must be a finite number ≥ 0, got {value!r}"
+        if self.loss > 1:
+            return "loss", f"is a probability, must be ≤ 1, got {self.loss!r}"
+        if self.burst is not None:
+            if not math.isfinite(self.burst) or self.burst < 1:
+                return "burst", f"a mean burst length in messages must be ≥ 1, got {self.burst!r}"
+            if self.loss >= 1:
+                return (
+                    "loss",
+                    "must be < 1 with a burst length (the chain must leave the bad state)",
+                )
+            if self.good_to_bad > 1:
+                top = self.burst / (1 + self.burst)
+                return (
+                    "loss",
+                    f"with a mean burst of {self.burst:g} messages the loss can be at most "
+                    f"{top:.3g} (got {self.loss:g})",
+                )
+        return None
+
+    @property
+    def perfect(self) -> bool:
+        return self.latency_ms == 0 and self.jitter_ms == 0 and self.loss == 0
+
+    @property
+    def bad_to_good(self) -> float:
+        """Gilbert–Elliott: P(bad → good) = 1 / burst."""
+        return 1.0 / self.burst if self.burst is not None else 1.0 - self.loss
+
+    @property
+    def good_to_bad(self) -> float:
+        """Gilbert–Elliott: P(good → bad), so that the stationary P(bad) is `loss`."""
+        if self.burst is None:
+            return self.loss
+        if self.loss == 0:
+            return 0.0
+        return self.loss / (self.burst * (1.0 - self.loss))
+
+    def delay_samples(self, dt: float) -> tuple[int, int]:
+        """(fixed latency, largest jitter) in whole samples of Δt = dt seconds."""
+        step_ms = dt * 1000.0
+        return _ceil_samples(self.latency_ms, step_ms), _ceil_samples(self.jitter_ms, step_ms)
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "latency_ms": self.latency_ms,
+            "jitter_ms": self.jitter_ms,
+            "loss": self.loss,
+        }
+        if self.burst is not None:
+            out["burst"] = self.burst
+        return out
+
+
+PERFECT = LinkModel()
+
+
+def _ceil_samples(ms: float, step_ms: float) -> int:
+    # ⌈ms / step⌉, robust to 300 / 100.00000000000001 and the like.
+    return max(0, math.ceil(ms / step_ms - 1e-9))
+
+
+def loss_sequence(model: LinkModel, rng: np.random.Generator, count: int) -> NDArray[np.bool_]:
+    """Which of `count` consecutive messages on a link are lost."""
+    u = rng.random(count)
+    if model.loss == 0:
+        return np.zeros(count, dtype=bool)
+    if model.burst is None:
+        return u < model.loss
+    # The Gilbert chain, started in its stationary distribution: message t is lost iff the
+    # chain is in the bad state at t; then it moves on.
+    to_bad, to_good = model.good_to_bad, model.bad_to_good
+    lost = np.empty(count, dtype=bool)
+    bad = rng.random() < model.loss
+    for t in range(count):
+        lost[t] = bad
+        bad = u[t] >= to_good if bad else u[t] < to_bad
+    return lost
+
+
+def delay_sequence(
+    model: LinkModel, rng: np.random.Generator, count: int, dt: float
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """Per message: the delay in whole samples (lockstep) and in seconds (real time), from
+    the same uniform draws."""
+    u = rng.random(count)
+    fixed, jitter = model.delay_samples(dt)
+    samples = fixed + np.minimum(np.floor(u * (jitter + 1)), jitter).astype(np.int64)
+    seconds = (model.latency_ms + u * model.jitter_ms) / 1000.0
+    return samples, seconds
+
+
+@dataclass(frozen=True)
+class LinkDraws:
+    """One link's fates for one iteration, by the message's index on the link."""
+
+    lost: NDArray[np.bool_]
+    samples: NDArray[np.int64]  # delay in samples (lockstep)
+    seconds: FloatArray  # delay in seconds (real time)
+
+
+def link_draws(
+    model: LinkModel, seed: int, link: LinkKey, q: int, count: int, dt: float
+) -> LinkDraws:
+    kind, sender, receiver = link
+    entropy = [int(seed), _KIND_ID[kind], sender + 1, receiver + 1, int(q)]
+    loss_seq, delay_seq = np.random.SeedSequence(entropy).spawn(2)
+    lost = loss_sequence(model, np.random.default_rng(loss_seq), count)
+    samples, seconds = delay_sequence(model, np.random.default_rng(delay_seq), count, dt)
+    return LinkDraws(lost, samples, seconds)
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """The radio of one run: which kinds of link the default model impairs, the default
+    model, and per-link models that override it (whatever `impair` says)."""
+
+    seed: int = 0
+    impair: frozenset[str] = frozenset({PLANS})
+    default: LinkModel = PERFECT
+    links: Mapping[LinkKey, LinkModel] = field(default_factory=dict)
+
+    def model(self, link: LinkKey) -> LinkModel:
+        if link in self.links:
+            return self.links[link]
+        return self.default if link[0] in self.impair else PERFECT
+
+    @property
+    def active(self) -> bool:
+        """Some link is impaired."""
+        return (bool(self.impair) and not self.default.perfect) or any(
+            not m.perfect for m in self.links.values()
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        """The `[radio]` table that `radio_from_dict` reads back to this config."""
+        out: dict[str, Any] = {"seed": self.seed, "impair": sorted(self.impair)}
+        out.update(self.default.as_dict())
+        rows = []
+        for (_kind, sender, receiver), m in sorted(self.links.items()):
+            row: dict[str, Any] = {
+                "from": "plant" if sender == PLANT else sender + 1,
+                "to": "plant" if receiver == PLANT else receiver + 1,
+            }
+            row.update(m.as_dict())
+            rows.append(row)
+        if rows:
+            out["links"] = rows
+        return out
+
+
+_MODEL_FIELDS = ("latency_ms", "jitter_ms", "loss", "burst")
+_RADIO_FIELDS = ("seed", "impair", *_MODEL_FIELDS, "links")
+
+
+def parse_impair(value: Any) -> frozenset[str]:
+    """ "plans", "states", "commands", "all", "none", a comma list or a list of them."""
+    items = value.split(",") if isinstance(value, str) else value
+    if not isinstance(items, list | tuple) or not all(isinstance(v, str) for v in items):
+        raise ValueError(f"must be plans, states, commands, all or none, got {value!r}")
+    out: set[str] = set()
+    for item in (v.strip() for v in items):
+        if item == "all":
+            out.update(KINDS)
+        elif item in KINDS:
+            out.add(item)
+        elif item not in ("none", ""):
+            raise ValueError(f"{item!r} is not plans, states, commands, all or none")
+    return frozenset(out)
+
+
+def _number(source: str, name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(source, name, f"must be a number, got {value!r}")
+    return float(value)
+
+
+def _model(
+    source: str, prefix: str, data: Mapping[str, Any], base: LinkModel, *, burst_zero: bool
+) -> LinkModel:
+    values = base.as_dict()
+    values.setdefault("burst", None)
+    for name in _MODEL_FIELDS:
+        if name in data:
+            number = _number(source, prefix + name, data[name])
+            # burst = 0 means Bernoulli (no burst), as on the command line.
+            values[name] = None if name == "burst" and burst_zero and number == 0 else number
+    try:
+        return LinkModel(**values)
+    except LinkModelError as exc:
+        raise ScenarioError(source, prefix + exc.field_name, exc.problem) from None
+
+
+def _end(source: str, name: str, value: Any, n: int) -> int:
+    if value == "plant":
+        return PLANT
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(source, name, f'must be a robot 1 … {n} or "plant", got {value!r}')
+    if not 1 <= value <= n:
+        raise ScenarioError(source, name, f"no robot {value} in a fleet of {n}")
+    return value - 1
+
+
+def radio_from_dict(
+    data: Mapping[str, Any],
+    scenario: Scenario,
+    *,
+    source: str = "<radio>",
+    prefix: str = "radio.",
+    base: RadioConfig | None = None,
+) -> RadioConfig:
+    """Validate a `[radio]` table (TOML or JSON) against the scenario's graph; fields it
+    does not set keep `base`'s values. Raises ScenarioError naming the field."""
+    from ildmpc.wire import plan_sources  # the core's rule of who takes whose plans
+
+    base = base or RadioConfig()
+    if not isinstance(data, Mapping):
+        raise ScenarioError(source, prefix.rstrip("."), "must be a table")
+    for key in data:
+        if key not in _RADIO_FIELDS:
+            raise ScenarioError(
+                source, prefix + key, f"unknown field (expected one of {', '.join(_RADIO_FIELDS)})"
+            )
+    seed = data.get("seed", base.seed)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(source, prefix + "seed", f"must be a whole number ≥ 0, got {seed!r}")
+    impair = base.impair
+    if "impair" in data:
+        try:
+            impair = parse_impair(data["impair"])
+        except ValueError as exc:
+            raise ScenarioError(source, prefix + "impair", str(exc)) from None
+    default = _model(source, prefix, data, base.default, burst_zero=True)
+    links = dict(base.links)
+    rows = data.get("links", [])
+    if not isinstance(rows, list) or not all(isinstance(r, Mapping) for r in rows):
+        raise ScenarioError(
+            source, prefix + "links", "must be an array of tables ([[radio.links]])"
+        )
+    n = scenario.n
+    seen: set[LinkKey] = set()
+    for r, row in enumerate(rows):
+        at = f"{prefix}links[{r}]."
+        for key in row:
+            if key not in ("from", "to", *_MODEL_FIELDS):
+                raise ScenarioError(
+                    source,
+                    at + key,
+                    "unknown field (expected from, to, " + ", ".join(_MODEL_FIELDS) + ")",
+                )
+        if "from" not in row or "to" not in row:
+            raise ScenarioError(source, at + ("to" if "from" in row else "from"), "missing")
+        sender = _end(source, at + "from", row["from"], n)
+        receiver = _end(source, at + "to", row["to"], n)
+        if sender == PLANT and receiver == PLANT:
+            raise ScenarioError(
+                source,
+                at + "to",
+                "a link runs between a robot and the plant or two robots, not the plant and itself",
+            )
+        if sender == PLANT:
+            link: LinkKey = (STATES, PLANT, receiver)
+        elif receiver == PLANT:
+            link = (COMMANDS, sender, PLANT)
+        else:
+            if sender not in plan_sources(scenario, receiver):
+                raise ScenarioError(
+                    source,
+                    at + "to",
+                    f"robot {receiver + 1} does not take robot {sender + 1}'s plans "
+                    f"(no such link in {scenario.name}'s graph)",
+                )
+            link = (PLANS, sender, receiver)
+        if link in seen:
+            raise ScenarioError(source, at + "from", "a second entry for the same link")
+        seen.add(link)
+        # Fields an entry does not set: the default model where its kind is impaired.
+        start = default if link[0] in impair else PERFECT
+        links[link] = _model(source, at, row, start, burst_zero=True)
+    return RadioConfig(seed=seed, impair=impair, default=default, links=links)
+
+
+# --------------------------------------------------------------------------- the medium
+
+
+@dataclass(frozen=True)
+class Delivery:
+    kind: str
+    sender: int
+    receiver: int
+    index: int  # the message's index on its link (plans: 0 = initial plan, k + 1 = made at k)
+    payload: Any
+
+
+class Medium:
+    """The messages in flight on every link of one run, and what each robot's links lost.
+
+    `send` decides a message's fate (from the seeded draws) at time `now` — a sample slot in
+    lockstep, seconds in real time — and `due(kind, now)` hands back, in order of delivery
+    time, what has arrived by then. A message older than one already delivered on its link
+    (overtaken under jitter) is not delivered: the receiver would take it for stale. It was
+    late, and is counted so.
+    """
+
+    def __init__(self, config: RadioConfig, scenario: Scenario, *, realtime: bool = False) -> None:
+        self.config = config
+        self.dt = scenario.dt
+        self.count = scenario.samples + 1  # messages per link and iteration, at most
+        self.realtime = realtime
+        self.q = -1
+        self._draws: dict[LinkKey, LinkDraws | None] = {}
+        self._flight: dict[str, list[tuple[float, int, Delivery]]] = {k: [] for k in KINDS}
+        self._seq = itertools.count()
+        self._newest: dict[LinkKey, int] = {}
+        self._counts = [dict.fromkeys(COUNTERS, 0) for _ in range(scenario.n)]
+        self.totals = dict.fromkeys(COUNTERS, 0)
+
+    def start(self, q: int) -> None:
+        """A new iteration: a quiet medium, each link's draws for q."""
+        self.q = q
+        self._draws.clear()
+        for heap in self._flight.values():
+            heap.clear()
+        self._newest.clear()
+
+    def _fate(self, link: LinkKey, index: int) -> tuple[bool, float]:
+        if link not in self._draws:
+            model = self.config.model(link)
+            self._draws[link] = (
+                None
+                if model.perfect
+                else link_draws(model, self.config.seed, link, self.q, self.count, self.dt)
+            )
+        draws = self._draws[link]
+        if draws is None or not 0 <= index < self.count:
+            return False, 0.0
+        delay = draws.seconds[index] if self.realtime else draws.samples[index]
+        return bool(draws.lost[index]), float(delay)
+
+    def _count(self, link: LinkKey, what: str) -> None:
+        kind, sender, receiver = link
+        robot = sender if kind == COMMANDS else receiver
+        name = f"{kind}_{what}"
+        self._counts[robot][name] += 1
+        self.totals[name] += 1
+
+    def send(
+        self, kind: str, sender: int, receiver: int, index: int, payload: Any, now: float
+    ) -> bool:
+        """Put a message on its link at `now`; False if the link loses it."""
+        link = (kind, sender, receiver)
+        lost, delay = self._fate(link, index)
+        if lost:
+            self._count(link, "lost")
+            return False
+        if delay > 0:
+            self._count(link, "late")
+        item = Delivery(kind, sender, receiver, index, payload)
+        heapq.heappush(self._flight[kind], (now + delay, next(self._seq), item))
+        return True
+
+    def due(self, kind: str, now: float) -> list[Delivery]:
+        """Every message of `kind` delivered by `now`, in order of delivery."""
+        heap, out = self._flight[kind], []
+        while heap and heap[0][0] <= now:
+            item = heapq.heappop(heap)[2]
+            link = (item.kind, item.sender, item.receiver)
+            if self._newest.get(link, -1) >= item.index:
+                continue  # overtaken: already counted late
+            self._newest[link] = item.index
+            out.append(item)
+        return out
+
+    def next_due(self) -> float | None:
+        heads = [heap[0][0] for heap in self._flight.values() if heap]
+        return min(heads) if heads else None
+
+    def newest(self, kind: str, sender: int, receiver: int) -> int | None:
+        """The index of the newest message delivered on a link in this iteration."""
+        return self._newest.get((kind, sender, receiver))
+
+    def take_counts(self, robot: int) -> dict[str, int]:
+        """Robot `robot`'s non-zero counts since the previous take."""
+        counts = self._counts[robot]
+        out = {name: v for name, v in counts.items() if v}
+        for name in counts:
+            counts[name] = 0
+        return out
+
+
+# --------------------------------------------------------------------------- own state
+
+
+class OwnState:
+    """What robot i acts on when its state for sample k has not reached it: the newest
+    state it did receive (at the start of an iteration, its known initial state), rolled
+    forward with its nominal model and the inputs it commanded since. It cannot know
+    whether the plant held a command, nor the disturbance; that is the price of the loss."""
+
+    def __init__(self, scenario: Scenario, robot: int) -> None:
+        spec = scenario.robots[robot]
+        self.model = nominal_model(spec, scenario.dt)
+        self.x0 = np.asarray(spec.x0, dtype=float)
+        self.rho0 = float(spec.rho0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.k, self.x, self.rho = 0, self.x0.copy(), self.rho0
+        self.inputs: dict[int, FloatArray] = {}
+
+    def observe(self, k: int, x: Sequence[float], rho: float) -> None:
+        """The true state of sample k reached the robot."""
+        if k >= self.k:
+            self.k, self.x, self.rho = k, np.asarray(x, dtype=float), float(rho)
+
+    def commanded(self, k: int, u: Sequence[float]) -> None:
+        self.inputs[k] = np.asarray(u, dtype=float)
+
+    def estimate(self, k: int) -> tuple[FloatArray, float]:
+        """X_i(k), ρ_i(k) predicted from the newest state known at or before k."""
+        x, rho = self.x.copy(), self.rho
+        for t in range(self.k, k):
+            x, rho = self.model.step(x, rho, self.inputs.get(t, np.zeros(2)))
+        return x, rho
