@@ -129,18 +129,23 @@ class ILDMPCController(RobotController):
         upper = np.concatenate(
             [np.full(n_u, self.u_max), np.full(n_l, np.inf), [1.0], np.zeros(TERMINAL)]
         )
-        # Everything the per-sample vectors need, folded into as few products as possible.
-        steps = np.arange(1, n_h + 1)
+        # The per-sample vectors are affine in v = [X(k), e(k … k+N−1), coupling residual
+        # of ρ(1 … N−1), input-free ρ(N)]: one product gives both q (inputs) and the
+        # input-free end point c, instead of a dozen small ones.
+        n_e, n_r = 3 * n_h, n_h - 1
+        affine = np.zeros((n_u + TERMINAL, 3 + n_e + n_r + 1))
+        affine[:n_u, :3] = 2.0 * g1.T @ pred.F[stage]
+        affine[:n_u, 3 : 3 + n_e] = 2.0 * g1.T @ pred.E[stage]
+        affine[:n_u, 3 + n_e : 3 + n_e + n_r] = 2.0 * l1.T
+        affine[n_u : n_u + 3, :3] = pred.F[3 * (n_h - 1) :]
+        affine[n_u : n_u + 3, 3 : 3 + n_e] = pred.E[3 * (n_h - 1) :]
+        affine[n_u + 3, -1] = 1.0
         return _Horizon(
             qp=DenseQP(p, a, lower, upper),
             p=p,
             gt=gt,
-            q_x=2.0 * g1.T @ pred.F[stage],
-            q_e=2.0 * g1.T @ pred.E[stage],
-            q_rho=2.0 * l1.T,
-            end_x=np.vstack([pred.F[3 * (n_h - 1) :], np.zeros((1, 3))]),
-            end_e=np.vstack([pred.E[3 * (n_h - 1) :], np.zeros((1, 3 * n_h))]),
-            rho_steps=steps * self.model.rho_rate,
+            affine=affine,
+            rho_steps=np.arange(1, n_h + 1) * self.model.rho_rate,
             first=first,
             delta_idx=delta_idx,
         )
@@ -157,14 +162,16 @@ class ILDMPCController(RobotController):
         h = problem
         n_u, n_l, n_j = 2 * n_h, len(self.safe_set), self.n_coupling
         end = k + n_h
-        e = self.offsets[k:end].ravel()
         free_rho = rho + h.rho_steps
+        v = np.concatenate(
+            (x, self.offsets[k:end].ravel(), n_j * free_rho[:-1] - targets[1:n_h], free_rho[-1:])
+        )
+        w = h.affine @ v
         q = np.zeros(n_u + n_l + TERMINAL)
-        q[:n_u] = h.q_x @ x + h.q_e @ e + h.q_rho @ (n_j * free_rho[:-1] - targets[1:n_h])
+        q[:n_u] = w[:n_u]
         q[n_u : n_u + n_l] = self.terminal_costs[:, end]
         # The input-free prediction's end, relative to the best stored terminal point.
-        ct = h.end_x @ x + h.end_e @ e - self.best_point[end]
-        ct[3] += free_rho[-1]
+        ct = w[n_u:] - self.best_point[end]
         h.qp.lower[h.first :] = -ct
         h.qp.upper[h.first :] = -ct
         delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
@@ -207,11 +214,7 @@ class _Horizon:
     qp: DenseQP
     p: FloatArray  # the dense P, to price a candidate against the solver's proposal
     gt: FloatArray  # [X(k+N); ρ(k+N)] from the inputs
-    q_x: FloatArray  # q of the inputs from X(k)
-    q_e: FloatArray  # … from the learned offsets e(k … k+N−1)
-    q_rho: FloatArray  # … from the coupling residual
-    end_x: FloatArray  # [X(k+N); ρ(k+N)] (no input) from X(k)
-    end_e: FloatArray  # … from the offsets
+    affine: FloatArray  # [q of the inputs; input-free end point] from the sample's data v
     rho_steps: FloatArray  # t · rate, t = 1 … N
     first: int  # first terminal row
     delta_idx: NDArray[np.int64]
