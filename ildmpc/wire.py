@@ -18,7 +18,8 @@ import logging
 import math
 import re
 from collections import Counter
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
@@ -39,6 +40,7 @@ ORCHESTRATOR = "orchestrator"
 
 # Message types.
 STATE, CMD, PLAN, CONTROL, MEMORY = "state", "cmd", "plan", "control", "memory"
+TICK = "tick"  # the radio relay's sample clock (docs/protocol.md §4.7)
 # Control commands.
 START, STOP, ABORT = "start", "stop", "abort"
 # Rejection reasons.
@@ -95,6 +97,14 @@ class Keys:
     def radio(self, to: int, sender: int) -> str:
         """The relayed copy of robot `sender`'s plan for robot `to`."""
         return f"{self.prefix}/radio/{to + 1}/from/{sender + 1}"
+
+    def radio_state(self, to: int) -> str:
+        """Robot `to`'s state as the radio relay delivers it (over its state link)."""
+        return f"{self.prefix}/radio/{to + 1}/state"
+
+    def tick(self, to: int) -> str:
+        """The radio relay's sample clock for robot `to`."""
+        return f"{self.prefix}/radio/{to + 1}/tick"
 
     @property
     def control(self) -> str:
@@ -182,6 +192,8 @@ class StateMsg:
     u: list[float]  # the input applied from k−1 to k ([0, 0] at k = 0)
     held: bool  # that input was a held command (none arrived in time)
     rejected: int  # messages on robot i's keys the plant rejected since its last state of i
+    # What robot i's radio links lost or delayed since the last state of i (relay only).
+    radio: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,6 +209,7 @@ class CmdMsg:
     status: str  # "solved", or the solver's word for what went wrong
     stale: int  # neighbour plans that were late for this sample (each shifted instead)
     rejected: int  # messages the agent rejected since its previous cmd
+    predicted: bool = False  # its state for k had not reached it: it acted on its prediction
 
 
 @dataclass(frozen=True, slots=True)
@@ -216,6 +229,18 @@ class PlanMsg:
     def order(self) -> tuple[int, int]:
         """(q, s) with s = −1 for an initial plan and k otherwise: later is larger."""
         return (self.q, -1 if self.initial else self.k)
+
+
+@dataclass(frozen=True, slots=True)
+class TickMsg:
+    """The radio relay's clock for robot i: sample k begins. Everything the tick names has
+    been published before it: decide with that, wait for nothing else."""
+
+    robot: int
+    q: int
+    k: int
+    state: int  # the sample of the newest state delivered to i in iteration q (−1: none)
+    plans: dict[int, int]  # source robot (0-based) → s of its newest plan delivered to i
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,6 +277,7 @@ def encode_state(
     *,
     held: bool = False,
     rejected: int = 0,
+    radio: Mapping[str, int] | None = None,
 ) -> bytes:
     body = _envelope(STATE, PLANT, q, k)
     body.update(
@@ -261,6 +287,8 @@ def encode_state(
         held=bool(held),
         rejected=int(rejected),
     )
+    if radio:
+        body["radio"] = {str(name): int(v) for name, v in radio.items()}
     return _pack(body)
 
 
@@ -275,6 +303,7 @@ def encode_cmd(
     status: str,
     stale: int = 0,
     rejected: int = 0,
+    predicted: bool = False,
 ) -> bytes:
     body = _envelope(CMD, agent_name(robot), q, k)
     body.update(
@@ -285,6 +314,14 @@ def encode_cmd(
         stale=int(stale),
         rejected=int(rejected),
     )
+    if predicted:
+        body["predicted"] = True
+    return _pack(body)
+
+
+def encode_tick(robot: int, q: int, k: int, *, state: int, plans: Mapping[int, int]) -> bytes:
+    body = _envelope(TICK, PLANT, q, k)
+    body.update(state=int(state), plans=[[int(j) + 1, int(s)] for j, s in sorted(plans.items())])
     return _pack(body)
 
 
@@ -429,6 +466,13 @@ def decode_state(payload: bytes, robot: int, limits: Limits) -> StateMsg:
     held = body.get("held")
     if type(held) is not bool:
         raise Rejected(MALFORMED, "held: not a boolean")
+    radio = body.get("radio", {})
+    if type(radio) is not dict or len(radio) > 16:
+        raise Rejected(MALFORMED, "radio: not a map of ≤ 16 counts")
+    for name in radio:
+        if type(name) is not str or len(name) > 32:
+            raise Rejected(MALFORMED, "radio: a key that is not a short string")
+        _int(radio, name, 0, 1 << 31)
     return StateMsg(
         robot,
         q,
@@ -438,6 +482,7 @@ def decode_state(payload: bytes, robot: int, limits: Limits) -> StateMsg:
         _floats(body.get("u"), "u", 2),
         held,
         _int(body, "rejected", 0, 1 << 31),
+        radio,
     )
 
 
@@ -451,6 +496,9 @@ def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
     residual = _float(body, "residual")
     if solve_ms < 0 or residual < 0:
         raise Rejected(RANGE, "solve_ms and residual must be ≥ 0")
+    predicted = body.get("predicted", False)
+    if type(predicted) is not bool:
+        raise Rejected(MALFORMED, "predicted: not a boolean")
     return CmdMsg(
         robot,
         q,
@@ -461,7 +509,27 @@ def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
         _str(body, "status"),
         _int(body, "stale", 0, limits.robots),
         _int(body, "rejected", 0, 1 << 31),
+        predicted,
     )
+
+
+def decode_tick(payload: bytes, robot: int, limits: Limits) -> TickMsg:
+    body = _unpack(payload, TICK, PLANT)
+    q, k = _qk(body, limits.samples - 1)
+    state = _int(body, "state", -1, k)
+    raw = body.get("plans")
+    if type(raw) is not list or len(raw) > limits.robots:
+        raise Rejected(MALFORMED, f"plans: not a list of ≤ {limits.robots} [robot, s] pairs")
+    plans: dict[int, int] = {}
+    for pair in raw:
+        if type(pair) is not list or len(pair) != 2:
+            raise Rejected(MALFORMED, "plans: an entry that is not a [robot, s] pair")
+        entry = {"robot": pair[0], "s": pair[1]}
+        j = _int(entry, "robot", 1, limits.robots) - 1
+        if j in plans:
+            raise Rejected(MALFORMED, f"plans: robot {j + 1} twice")
+        plans[j] = _int(entry, "s", -1, k - 1)
+    return TickMsg(robot, q, k, state, plans)
 
 
 def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
