@@ -9,16 +9,26 @@ Whether a message is older than what the receiver already has ("stale") depends 
 receiver's state, so the receiver checks that with `newer`; `Rejections` counts and logs
 every rejection once per key and reason.
 
+Authentication: with an `Auth` (the run's key), every encoder appends a tag — HMAC-SHA256
+under the key, over the key the message is first published on (its origin, which names the
+run) and the message's bytes — and every decoder checks it before it parses anything, so a
+message that was not made with the run's key is rejected as `forged`. A process of the
+fleet sets its key once with `use_key`; `auth=None` means that process-wide key (none set:
+messages are neither tagged nor checked, as for a read-only watcher without the key).
+
 Robots are 0-based in code and 1-based on the wire and in keys ("agent/3" is robot 2).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import math
 import re
+import secrets
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,6 +51,7 @@ ORCHESTRATOR = "orchestrator"
 # Message types.
 STATE, CMD, PLAN, CONTROL, MEMORY = "state", "cmd", "plan", "control", "memory"
 TICK = "tick"  # the radio relay's sample clock (docs/protocol.md §4.7)
+JOIN = "join"  # an agent's join query (when it starts or restarts) and its reply
 # Control commands.
 START, STOP, ABORT = "start", "stop", "abort"
 # Rejection reasons.
@@ -51,7 +62,8 @@ SHAPE = "shape"  # an array of the wrong length
 NON_FINITE = "non-finite"  # NaN or ±inf where a number is expected
 RANGE = "range"  # q, k, an input or a count outside what the run allows
 STALE = "stale"  # not newer than what the receiver already has
-REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE)
+FORGED = "forged"  # no tag, or not the tag the run's key gives (authentication on)
+REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE, FORGED)
 
 _RUN_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
@@ -113,6 +125,10 @@ class Keys:
     def memory(self, i: int, q: int) -> str:
         return f"{self.prefix}/memory/{i + 1}/{q}"
 
+    def join(self, i: int) -> str:
+        """The orchestrator's queryable that tells agent i where the run is."""
+        return f"{self.prefix}/join/{i + 1}"
+
     def alive(self, role: str, i: int = 0) -> str:
         """Liveliness token of a process: agents by 1-based robot, singletons as 0."""
         return f"{self.prefix}/alive/{role}/{i + 1 if role == 'agent' else 0}"
@@ -154,6 +170,91 @@ def plan_sources(scenario: Scenario, i: int) -> tuple[int, ...]:
 def plan_receivers(scenario: Scenario, j: int) -> tuple[int, ...]:
     """The robots that subscribe to robot j's plans (where the radio relay sends them)."""
     return tuple(i for i in range(scenario.n) if j in plan_sources(scenario, i))
+
+
+# --------------------------------------------------------------------------- authentication
+
+KEY_BYTES = 32  # a new run key
+MIN_KEY_BYTES = 16
+TAG_BYTES = 16  # HMAC-SHA256 truncated to 128 bits
+# A tagged message ends with its map's last entry: the key "mac" (fixstr 3) and a bin 8 of
+# TAG_BYTES bytes, the tag itself. The tag covers everything before it.
+_TAG_TRAILER = b"\xa3mac\xc4" + bytes([TAG_BYTES])
+
+
+def new_key() -> bytes:
+    """A fresh random run key."""
+    return secrets.token_bytes(KEY_BYTES)
+
+
+def format_key(key: bytes) -> bytes:
+    """A key as a key file holds it: hexadecimal, one line."""
+    return key.hex().encode() + b"\n"
+
+
+def parse_key(data: bytes) -> bytes:
+    """The key of a key file (or key pipe): hexadecimal digits, surrounding space ignored.
+    Raises ValueError with a one-line reason."""
+    try:
+        key = bytes.fromhex(data.strip().decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        raise ValueError("not a key: expected hexadecimal digits on one line") from None
+    if len(key) < MIN_KEY_BYTES:
+        raise ValueError(f"a key of {len(key)} bytes is too short (at least {MIN_KEY_BYTES})")
+    return key
+
+
+class Auth:
+    """The run's message authentication: tag = HMAC-SHA256(key, origin ‖ 0x00 ‖ signed)[:16],
+    `origin` the full key a message is first published on (it names the run), `signed` the
+    message's bytes before the tag."""
+
+    def __init__(self, key: bytes, run_id: str) -> None:
+        if len(key) < MIN_KEY_BYTES:
+            raise ValueError(f"a key of {len(key)} bytes is too short (at least {MIN_KEY_BYTES})")
+        self.keys = Keys(run_id)
+        self._mac = hmac.new(key, digestmod=hashlib.sha256)
+
+    def tag(self, origin: str, signed: bytes) -> bytes:
+        mac = self._mac.copy()
+        mac.update(origin.encode())
+        mac.update(b"\0")
+        mac.update(signed)
+        return mac.digest()[:TAG_BYTES]
+
+    def seal(self, origin: str, body: dict[str, Any]) -> bytes:
+        """The body packed with its tag as the map's last entry."""
+        body.pop("mac", None)
+        body["mac"] = bytes(TAG_BYTES)
+        packed = _pack(body)
+        signed = packed[:-TAG_BYTES]
+        return signed + self.tag(origin, signed)
+
+    def check(self, origin: str, payload: bytes) -> None:
+        """Raises Rejected(forged) unless `payload` ends with the tag of everything before it."""
+        end = len(payload) - TAG_BYTES
+        if end < len(_TAG_TRAILER) or not payload.endswith(_TAG_TRAILER, 0, end):
+            raise Rejected(FORGED, "no authentication tag")
+        if not hmac.compare_digest(payload[end:], self.tag(origin, payload[:end])):
+            raise Rejected(FORGED, "the authentication tag is wrong")
+
+
+_process_auth: Auth | None = None
+
+
+def use_key(key: bytes | None, run_id: str) -> Auth | None:
+    """Set this process's key (None: no authentication) for every `auth=None` call."""
+    global _process_auth
+    _process_auth = None if key is None else Auth(key, run_id)
+    return _process_auth
+
+
+def process_auth() -> Auth | None:
+    return _process_auth
+
+
+def _the(auth: Auth | None) -> Auth | None:
+    return auth if auth is not None else _process_auth
 
 
 # --------------------------------------------------------------------------- limits
@@ -256,11 +357,32 @@ class ControlMsg:
         return IterationSpec(self.q, self.kind, self.controller, dict(self.params or {}))
 
 
+@dataclass(frozen=True, slots=True)
+class JoinMsg:
+    """The orchestrator's answer to agent i's join query: where the run is now. `running`:
+    iteration q is under way (its spec, and robot i's newest state message as the plant
+    published it, if any, of sample k); otherwise the agent waits for the next start."""
+
+    robot: int
+    q: int
+    k: int
+    running: bool
+    spec: IterationSpec | None = None
+    state: bytes | None = None
+
+
 # --------------------------------------------------------------------------- encoding
 
 
 def _pack(body: dict[str, Any]) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
+
+
+def _out(body: dict[str, Any], auth: Auth | None, origin: Callable[[Keys], str]) -> bytes:
+    """`body` packed, and tagged under `auth` (or the process key) if there is one;
+    `origin(keys)` is the key the message is first published on."""
+    auth = _the(auth)
+    return _pack(body) if auth is None else auth.seal(origin(auth.keys), body)
 
 
 def _envelope(kind: str, sender: str, q: int, k: int) -> dict[str, Any]:
@@ -278,6 +400,7 @@ def encode_state(
     held: bool = False,
     rejected: int = 0,
     radio: Mapping[str, int] | None = None,
+    auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(STATE, PLANT, q, k)
     body.update(
@@ -289,7 +412,7 @@ def encode_state(
     )
     if radio:
         body["radio"] = {str(name): int(v) for name, v in radio.items()}
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.state(robot))
 
 
 def encode_cmd(
@@ -304,6 +427,7 @@ def encode_cmd(
     stale: int = 0,
     rejected: int = 0,
     predicted: bool = False,
+    auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(CMD, agent_name(robot), q, k)
     body.update(
@@ -316,17 +440,26 @@ def encode_cmd(
     )
     if predicted:
         body["predicted"] = True
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.cmd(robot))
 
 
-def encode_tick(robot: int, q: int, k: int, *, state: int, plans: Mapping[int, int]) -> bytes:
+def encode_tick(
+    robot: int, q: int, k: int, *, state: int, plans: Mapping[int, int], auth: Auth | None = None
+) -> bytes:
     body = _envelope(TICK, PLANT, q, k)
     body.update(state=int(state), plans=[[int(j) + 1, int(s)] for j, s in sorted(plans.items())])
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.tick(robot))
 
 
 def encode_plan(
-    robot: int, q: int, k: int, rho: FloatArray, x: FloatArray, *, initial: bool = False
+    robot: int,
+    q: int,
+    k: int,
+    rho: FloatArray,
+    x: FloatArray,
+    *,
+    initial: bool = False,
+    auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(PLAN, agent_name(robot), q, k)
     body.update(
@@ -334,28 +467,37 @@ def encode_plan(
         x=[float(v) for v in x],
         initial=bool(initial),
     )
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.plan(robot))
+
+
+def _spec_fields(spec: IterationSpec) -> dict[str, Any]:
+    return {
+        "kind": spec.kind,
+        "controller": spec.controller,
+        "params": {str(n): float(v) for n, v in spec.params.items()},
+    }
 
 
 def encode_control(
-    q: int, command: str, *, spec: IterationSpec | None = None, reason: str = ""
+    q: int,
+    command: str,
+    *,
+    spec: IterationSpec | None = None,
+    reason: str = "",
+    auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(CONTROL, ORCHESTRATOR, q, 0)
     body["command"] = command
     if command == START:
         if spec is None:
             raise ValueError("a start message needs the iteration's spec")
-        body.update(
-            kind=spec.kind,
-            controller=spec.controller,
-            params={str(n): float(v) for n, v in spec.params.items()},
-        )
+        body.update(_spec_fields(spec))
     else:
         body["reason"] = reason
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.control)
 
 
-def encode_memory(stored: StoredIteration) -> bytes:
+def encode_memory(stored: StoredIteration, *, robot: int, auth: Auth | None = None) -> bytes:
     """Robot i's iteration q as the memory queryable answers it (k = T)."""
     body = _envelope(MEMORY, ORCHESTRATOR, stored.q, len(stored.u))
     body.update(
@@ -366,16 +508,60 @@ def encode_memory(stored: StoredIteration) -> bytes:
         phi=float(stored.phi),
         fleet_phi=float(stored.fleet_phi),
     )
-    return _pack(body)
+    return _out(body, auth, lambda keys: keys.memory(robot, stored.q))
+
+
+def encode_hello(robot: int, nonce: bytes, *, auth: Auth | None = None) -> bytes:
+    """Agent i's join query: 'I am up; where is the run?' (`nonce`: the reply echoes it)."""
+    body = _envelope(JOIN, agent_name(robot), 0, 0)
+    body["nonce"] = bytes(nonce)
+    return _out(body, auth, lambda keys: keys.join(robot))
+
+
+def encode_join(
+    robot: int,
+    nonce: bytes,
+    *,
+    q: int,
+    spec: IterationSpec | None = None,
+    k: int = 0,
+    state: bytes | None = None,
+    auth: Auth | None = None,
+) -> bytes:
+    """The orchestrator's reply to agent i's join query: iteration `spec` is running (with
+    `state`, robot i's newest state message, of sample k), or nothing is (spec None; q is
+    then the next iteration)."""
+    body = _envelope(JOIN, ORCHESTRATOR, q, k)
+    body["nonce"] = bytes(nonce)
+    body["running"] = spec is not None
+    if spec is not None:
+        body.update(_spec_fields(spec))
+        if state is not None:
+            body["state"] = bytes(state)
+    return _out(body, auth, lambda keys: keys.join(robot))
 
 
 # --------------------------------------------------------------------------- decoding
 
 
-def _unpack(payload: bytes, kind: str, sender: str) -> dict[str, Any]:
-    """The checks every message passes: size, msgpack, map, version, type, sender."""
+def _unpack(
+    payload: bytes,
+    kind: str,
+    sender: str,
+    auth: Auth | None = None,
+    origin: Callable[[Keys], str] | None = None,
+) -> dict[str, Any]:
+    """The checks every message passes: size, tag (authentication on; `origin(keys)` is the
+    key the message was first published on), msgpack, map, version, type, sender."""
+    if type(payload) is not bytes:
+        raise Rejected(MALFORMED, f"a {type(payload).__name__}, not bytes")
     if len(payload) > MAX_PAYLOAD:
         raise Rejected(MALFORMED, f"{len(payload)} bytes is more than {MAX_PAYLOAD}")
+    auth = _the(auth)
+    if auth is not None:
+        if origin is None:  # a decoder that does not say where its messages come from
+            raise Rejected(FORGED, f"no origin to check a {kind} message's tag against")
+        auth.check(origin(auth.keys), payload)
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many kinds; every one means "not a message"
@@ -396,6 +582,8 @@ def _unpack(payload: bytes, kind: str, sender: str) -> dict[str, Any]:
     mac = body.get("mac")
     if mac is not None and type(mac) is not bytes:
         raise Rejected(MALFORMED, "mac: not bytes")
+    if auth is not None and mac != payload[-TAG_BYTES:]:
+        raise Rejected(FORGED, "the tag is not the message's last entry")
     return body
 
 
@@ -460,8 +648,10 @@ def _qk(body: dict[str, Any], k_max: int) -> tuple[int, int]:
     return _int(body, "q", 0, 1 << 31), _int(body, "k", 0, k_max)
 
 
-def decode_state(payload: bytes, robot: int, limits: Limits) -> StateMsg:
-    body = _unpack(payload, STATE, PLANT)
+def decode_state(
+    payload: bytes, robot: int, limits: Limits, *, auth: Auth | None = None
+) -> StateMsg:
+    body = _unpack(payload, STATE, PLANT, auth, lambda keys: keys.state(robot))
     q, k = _qk(body, limits.samples)
     held = body.get("held")
     if type(held) is not bool:
@@ -486,8 +676,8 @@ def decode_state(payload: bytes, robot: int, limits: Limits) -> StateMsg:
     )
 
 
-def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
-    body = _unpack(payload, CMD, agent_name(robot))
+def decode_cmd(payload: bytes, robot: int, limits: Limits, *, auth: Auth | None = None) -> CmdMsg:
+    body = _unpack(payload, CMD, agent_name(robot), auth, lambda keys: keys.cmd(robot))
     q, k = _qk(body, limits.samples - 1)
     u = _floats(body.get("u"), "u", 2)
     if abs(u[0]) > limits.u_max or abs(u[1]) > limits.u_max:
@@ -513,8 +703,8 @@ def decode_cmd(payload: bytes, robot: int, limits: Limits) -> CmdMsg:
     )
 
 
-def decode_tick(payload: bytes, robot: int, limits: Limits) -> TickMsg:
-    body = _unpack(payload, TICK, PLANT)
+def decode_tick(payload: bytes, robot: int, limits: Limits, *, auth: Auth | None = None) -> TickMsg:
+    body = _unpack(payload, TICK, PLANT, auth, lambda keys: keys.tick(robot))
     q, k = _qk(body, limits.samples - 1)
     state = _int(body, "state", -1, k)
     raw = body.get("plans")
@@ -532,8 +722,8 @@ def decode_tick(payload: bytes, robot: int, limits: Limits) -> TickMsg:
     return TickMsg(robot, q, k, state, plans)
 
 
-def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
-    body = _unpack(payload, PLAN, agent_name(robot))
+def decode_plan(payload: bytes, robot: int, limits: Limits, *, auth: Auth | None = None) -> PlanMsg:
+    body = _unpack(payload, PLAN, agent_name(robot), auth, lambda keys: keys.plan(robot))
     q, k = _qk(body, limits.samples - 1)
     initial = body.get("initial")
     if type(initial) is not bool:
@@ -552,33 +742,41 @@ def decode_plan(payload: bytes, robot: int, limits: Limits) -> PlanMsg:
     )
 
 
-def decode_control(payload: bytes) -> ControlMsg:
-    body = _unpack(payload, CONTROL, ORCHESTRATOR)
+def _spec(body: dict[str, Any], q: int) -> IterationSpec:
+    """The iteration of a start (or join) message: kind, controller, params."""
+    kind = body.get("kind")
+    if kind not in (INITIAL, LEARNING):
+        raise Rejected(MALFORMED, f"kind: {kind!r} is not {INITIAL!r} or {LEARNING!r}")
+    controller = body.get("controller")
+    if controller not in CONTROLLERS:
+        raise Rejected(MALFORMED, f"controller: {controller!r} is not one of {CONTROLLERS}")
+    raw = body.get("params")
+    if type(raw) is not dict or len(raw) > 16:
+        raise Rejected(MALFORMED, "params: not a map of ≤ 16 numbers")
+    params = {}
+    for name in raw:
+        if type(name) is not str:
+            raise Rejected(MALFORMED, "params: a key that is not a string")
+        params[name] = _float(raw, name)
+    return IterationSpec(q, kind, controller, params)
+
+
+def decode_control(payload: bytes, *, auth: Auth | None = None) -> ControlMsg:
+    body = _unpack(payload, CONTROL, ORCHESTRATOR, auth, lambda keys: keys.control)
     q, _ = _qk(body, 0)
     command = body.get("command")
     if command == START:
-        kind = body.get("kind")
-        if kind not in (INITIAL, LEARNING):
-            raise Rejected(MALFORMED, f"kind: {kind!r} is not {INITIAL!r} or {LEARNING!r}")
-        controller = body.get("controller")
-        if controller not in CONTROLLERS:
-            raise Rejected(MALFORMED, f"controller: {controller!r} is not one of {CONTROLLERS}")
-        raw = body.get("params")
-        if type(raw) is not dict or len(raw) > 16:
-            raise Rejected(MALFORMED, "params: not a map of ≤ 16 numbers")
-        params = {}
-        for name in raw:
-            if type(name) is not str:
-                raise Rejected(MALFORMED, "params: a key that is not a string")
-            params[name] = _float(raw, name)
-        return ControlMsg(q, START, kind, controller, params)
+        spec = _spec(body, q)
+        return ControlMsg(q, START, spec.kind, spec.controller, spec.params)
     if command in (STOP, ABORT):
         return ControlMsg(q, command, reason=_str(body, "reason", default=""))
     raise Rejected(MALFORMED, f"command: {command!r} is not start, stop or abort")
 
 
-def decode_memory(payload: bytes, q: int, limits: Limits) -> StoredIteration:
-    body = _unpack(payload, MEMORY, ORCHESTRATOR)
+def decode_memory(
+    payload: bytes, q: int, limits: Limits, *, robot: int, auth: Auth | None = None
+) -> StoredIteration:
+    body = _unpack(payload, MEMORY, ORCHESTRATOR, auth, lambda keys: keys.memory(robot, q))
     got_q, _ = _qk(body, limits.samples)
     if got_q != q:
         raise Rejected(MISADDRESSED, f"iteration {got_q} in the reply to a query for {q}")
@@ -592,6 +790,39 @@ def decode_memory(payload: bytes, q: int, limits: Limits) -> StoredIteration:
         phi=_float(body, "phi", cost=True),
         fleet_phi=_float(body, "fleet_phi", cost=True),
     )
+
+
+def _nonce(body: dict[str, Any]) -> bytes:
+    nonce = body.get("nonce")
+    if type(nonce) is not bytes or not 8 <= len(nonce) <= 64:
+        raise Rejected(MALFORMED, "nonce: not 8 … 64 bytes")
+    return nonce
+
+
+def decode_hello(payload: bytes, robot: int, *, auth: Auth | None = None) -> bytes:
+    """Agent i's join query; returns its nonce."""
+    body = _unpack(payload, JOIN, agent_name(robot), auth, lambda keys: keys.join(robot))
+    _qk(body, 0)
+    return _nonce(body)
+
+
+def decode_join(
+    payload: bytes, robot: int, nonce: bytes, limits: Limits, *, auth: Auth | None = None
+) -> JoinMsg:
+    """The reply to agent i's join query with `nonce` (a reply to another query is stale)."""
+    body = _unpack(payload, JOIN, ORCHESTRATOR, auth, lambda keys: keys.join(robot))
+    q, k = _qk(body, limits.samples)
+    if _nonce(body) != nonce:
+        raise Rejected(STALE, "the reply to another join query")
+    running = body.get("running")
+    if type(running) is not bool:
+        raise Rejected(MALFORMED, "running: not a boolean")
+    if not running:
+        return JoinMsg(robot, q, k, False)
+    state = body.get("state")
+    if state is not None and type(state) is not bytes:
+        raise Rejected(MALFORMED, "state: not bytes")
+    return JoinMsg(robot, q, k, True, _spec(body, q), state)
 
 
 # --------------------------------------------------------------------------- receivers

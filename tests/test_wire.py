@@ -1,6 +1,7 @@
-"""The wire format (docs/protocol.md): exact round trips, every rejection rule, and a
-validator that nothing — random bytes or well-formed nonsense — gets past with anything
-but `Rejected`."""
+"""The wire format (docs/protocol.md): exact round trips, every rejection rule, message
+authentication (a tag under the run's key that nothing forged or moved passes), and a
+validator that nothing — random bytes or well-formed nonsense, tagged or not — gets past
+with anything but `Rejected`."""
 
 from __future__ import annotations
 
@@ -25,11 +26,13 @@ from ildmpc.memory import INITIAL, LEARNING, StoredIteration
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
 from ildmpc.wire import (
+    FORGED,
     MALFORMED,
     MISADDRESSED,
     NON_FINITE,
     RANGE,
     SHAPE,
+    STALE,
     VERSION,
     Keys,
     Limits,
@@ -38,6 +41,11 @@ from ildmpc.wire import (
 )
 
 LIMITS = Limits(robots=5, samples=20, horizon=10, u_max=2.0)
+RUN = "run-7"
+AUTH = wire.Auth(bytes(range(32)), RUN)
+OTHER_KEY = wire.Auth(bytes(range(1, 33)), RUN)
+OTHER_RUN = wire.Auth(bytes(range(32)), "run-8")
+NONCE = b"\x01" * 12
 AWKWARD = [0.1, -0.0, 5e-324, 1.7976931348623157e308, -1 / 3, 2.0**-1074 * 3]
 
 
@@ -174,7 +182,7 @@ def test_control_round_trips() -> None:
 
 def test_memory_round_trip_is_bit_exact() -> None:
     s = stored()
-    got = wire.decode_memory(wire.encode_memory(s), 2, LIMITS)
+    got = wire.decode_memory(wire.encode_memory(s, robot=1), 2, LIMITS, robot=1)
     for name in ("x", "rho", "u", "cost_to_go"):
         assert getattr(got, name).shape == getattr(s, name).shape
         assert bits(getattr(got, name)) == bits(getattr(s, name))
@@ -183,17 +191,17 @@ def test_memory_round_trip_is_bit_exact() -> None:
 
 def test_memory_of_a_diverged_iteration_keeps_its_infinite_cost() -> None:
     s = replace(stored(), phi=math.inf, fleet_phi=math.inf)
-    assert wire.decode_memory(wire.encode_memory(s), 2, LIMITS).phi == math.inf
-    body = unpack(wire.encode_memory(s))
+    assert wire.decode_memory(wire.encode_memory(s, robot=1), 2, LIMITS, robot=1).phi == math.inf
+    body = unpack(wire.encode_memory(s, robot=1))
     body["phi"] = math.nan
     with pytest.raises(Rejected) as exc:
-        wire.decode_memory(pack(body), 2, LIMITS)
+        wire.decode_memory(pack(body), 2, LIMITS, robot=1)
     assert exc.value.reason == NON_FINITE
 
 
 def test_memory_reply_for_another_iteration_is_misaddressed() -> None:
     with pytest.raises(Rejected) as exc:
-        wire.decode_memory(wire.encode_memory(stored()), 3, LIMITS)
+        wire.decode_memory(wire.encode_memory(stored(), robot=1), 3, LIMITS, robot=1)
     assert exc.value.reason == MISADDRESSED
 
 
@@ -288,6 +296,145 @@ def test_control_rejections() -> None:
         assert reason(pack({**start, **change}), wire.decode_control) == expected, change
 
 
+# --------------------------------------------------------------------------- authentication
+
+
+def tagged_messages(auth: wire.Auth | None) -> list[tuple[bytes, object]]:
+    """(payload, decode) for one message of every type, tagged under `auth`."""
+    spec = IterationSpec(1, LEARNING, "ildmpc")
+    state = wire.encode_state(0, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=auth)
+    return [
+        (state, lambda p, a: wire.decode_state(p, 0, LIMITS, auth=a)),
+        (
+            wire.encode_cmd(
+                1, 3, 7, np.array([0.5, 0.0]), solve_ms=1, residual=0, status="solved", auth=auth
+            ),
+            lambda p, a: wire.decode_cmd(p, 1, LIMITS, auth=a),
+        ),
+        (
+            wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=auth),
+            lambda p, a: wire.decode_plan(p, 1, LIMITS, auth=a),
+        ),
+        (
+            wire.encode_tick(1, 3, 7, state=7, plans={0: 6}, auth=auth),
+            lambda p, a: wire.decode_tick(p, 1, LIMITS, auth=a),
+        ),
+        (
+            wire.encode_control(1, wire.START, spec=spec, auth=auth),
+            lambda p, a: wire.decode_control(p, auth=a),
+        ),
+        (
+            wire.encode_memory(stored(), robot=1, auth=auth),
+            lambda p, a: wire.decode_memory(p, 2, LIMITS, robot=1, auth=a),
+        ),
+        (wire.encode_hello(1, NONCE, auth=auth), lambda p, a: wire.decode_hello(p, 1, auth=a)),
+        (
+            wire.encode_join(1, NONCE, q=1, spec=spec, k=7, state=state, auth=auth),
+            lambda p, a: wire.decode_join(p, 1, NONCE, LIMITS, auth=a),
+        ),
+    ]
+
+
+@pytest.mark.parametrize("index", range(8))
+def test_every_message_carries_a_tag_that_only_the_run_key_makes(index: int) -> None:
+    payload, decode = tagged_messages(AUTH)[index]
+    body = unpack(payload)
+    assert list(body)[-1] == "mac" and len(body["mac"]) == wire.TAG_BYTES
+    decode(payload, AUTH)  # accepted under the run's key
+    decode(payload, None)  # and by a receiver that does not check (the tag is ignored)
+    untagged, _ = tagged_messages(None)[index]
+    assert "mac" not in unpack(untagged)
+    flipped = bytearray(payload)
+    flipped[len(payload) // 2] ^= 0x04
+    for forged in (
+        untagged,  # no tag
+        payload[:-1] + bytes([payload[-1] ^ 1]),  # a wrong tag
+        bytes(flipped),  # a changed body
+        tagged_messages(OTHER_KEY)[index][0],  # another key
+        tagged_messages(OTHER_RUN)[index][0],  # the same key, another run
+        pack({**body, "mac": body["mac"], "extra": 1}),  # the tag not the last entry
+    ):
+        with pytest.raises(Rejected) as exc:
+            decode(forged, AUTH)
+        assert exc.value.reason == FORGED
+
+
+def test_a_tag_binds_the_message_to_the_key_it_was_published_on() -> None:
+    """A state of robot 1 replayed on robot 2's key, a memory reply of robot 2 given to robot
+    3's query, a plan of robot 2 offered as robot 3's: forged, though each is authentic."""
+    state = wire.encode_state(0, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=AUTH)
+    memory = wire.encode_memory(stored(), robot=1, auth=AUTH)
+    for decode in (
+        lambda: wire.decode_state(state, 1, LIMITS, auth=AUTH),
+        lambda: wire.decode_memory(memory, 2, LIMITS, robot=2, auth=AUTH),
+        lambda: wire.decode_join(
+            wire.encode_join(1, NONCE, q=0, auth=AUTH), 2, NONCE, LIMITS, auth=AUTH
+        ),
+    ):
+        with pytest.raises(Rejected) as exc:
+            decode()
+        assert exc.value.reason == FORGED
+    # Relayed plans keep their bytes and their origin, robot 2's plan key.
+    plan = wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH)
+    assert wire.decode_plan(plan, 1, LIMITS, auth=AUTH).k == 7
+    assert reason(plan, lambda p: wire.decode_plan(p, 2, LIMITS, auth=AUTH)) == FORGED
+
+
+def test_the_process_key_tags_and_checks_by_default() -> None:
+    try:
+        assert wire.use_key(bytes(range(32)), RUN) is wire.process_auth()
+        payload = wire.encode_state(0, 3, 7, np.ones(3), 2.0, np.zeros(2))
+        assert payload == wire.encode_state(0, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=AUTH)
+        assert wire.decode_state(payload, 0, LIMITS).k == 7
+        assert reason(pack(good_state()), lambda p: wire.decode_state(p, 0, LIMITS)) == FORGED
+    finally:
+        wire.use_key(None, RUN)
+    assert wire.process_auth() is None
+    assert wire.decode_state(pack(good_state()), 0, LIMITS).k == 7
+
+
+def test_key_files() -> None:
+    key = wire.new_key()
+    assert len(key) == wire.KEY_BYTES and wire.new_key() != key
+    assert wire.parse_key(wire.format_key(key)) == key
+    assert wire.parse_key(b"  " + key.hex().upper().encode() + b"\r\n") == key
+    for bad in (b"", b"zz" * 16, b"ab" * 15, "é".encode() * 20, b"0102 0304"):
+        with pytest.raises(ValueError):
+            wire.parse_key(bad)
+    with pytest.raises(ValueError):
+        wire.Auth(b"short", RUN)
+
+
+def test_join_round_trips() -> None:
+    assert wire.decode_hello(wire.encode_hello(2, NONCE), 2) == NONCE
+    idle = wire.decode_join(wire.encode_join(2, NONCE, q=4), 2, NONCE, LIMITS)
+    assert (idle.q, idle.running, idle.spec, idle.state) == (4, False, None, None)
+    spec = IterationSpec(3, INITIAL, "dmpc", {"input_weight": 0.5})
+    state = wire.encode_state(2, 3, 9, np.ones(3), 2.0, np.zeros(2))
+    got = wire.decode_join(
+        wire.encode_join(2, NONCE, q=3, spec=spec, k=9, state=state), 2, NONCE, LIMITS
+    )
+    assert (got.q, got.k, got.running, got.spec, got.state) == (3, 9, True, spec, state)
+    other = b"\x02" * 12
+    assert (
+        reason(wire.encode_join(2, other, q=3), lambda p: wire.decode_join(p, 2, NONCE, LIMITS))
+        == STALE
+    )
+    for body in (
+        {**unpack(wire.encode_hello(2, NONCE)), "nonce": b"short"},
+        {**unpack(wire.encode_join(2, NONCE, q=3)), "running": 1},
+        {**unpack(wire.encode_join(2, NONCE, q=3, spec=spec, state=state)), "state": "text"},
+        {**unpack(wire.encode_join(2, NONCE, q=3, spec=spec)), "controller": "pid"},
+    ):
+        decode = wire.decode_hello if body["sender"] != "orchestrator" else None
+        with pytest.raises(Rejected) as exc:
+            if decode is not None:
+                decode(pack(body), 2)
+            else:
+                wire.decode_join(pack(body), 2, NONCE, LIMITS)
+        assert exc.value.reason == MALFORMED
+
+
 # --------------------------------------------------------------------------- keys
 
 
@@ -296,6 +443,7 @@ def test_keys_and_their_robots() -> None:
     assert keys.state(0) == "ildmpc/run-7/robot/1/state"
     assert keys.radio(2, 4) == "ildmpc/run-7/radio/3/from/5"
     assert keys.memory(1, 6) == "ildmpc/run-7/memory/2/6"
+    assert keys.join(1) == "ildmpc/run-7/join/2"
     assert keys.alive("agent", 4) == "ildmpc/run-7/alive/agent/5"
     assert keys.alive("plant") == "ildmpc/run-7/alive/plant/0"
     assert keys.robot_of(keys.cmd(4), 5) == 4
@@ -358,12 +506,17 @@ def test_the_wire_format_never_imports_zenoh() -> None:
 
 # --------------------------------------------------------------------------- property tests
 
+# Every decoder, with the run's key (auth = AUTH) or without (auth = None), and the key its
+# messages are first published on (what their tag is bound to).
 DECODERS = [
-    lambda p: wire.decode_state(p, 0, LIMITS),
-    lambda p: wire.decode_cmd(p, 1, LIMITS),
-    lambda p: wire.decode_plan(p, 1, LIMITS),
-    wire.decode_control,
-    lambda p: wire.decode_memory(p, 2, LIMITS),
+    (lambda p, a: wire.decode_state(p, 0, LIMITS, auth=a), lambda k: k.state(0)),
+    (lambda p, a: wire.decode_cmd(p, 1, LIMITS, auth=a), lambda k: k.cmd(1)),
+    (lambda p, a: wire.decode_plan(p, 1, LIMITS, auth=a), lambda k: k.plan(1)),
+    (lambda p, a: wire.decode_control(p, auth=a), lambda k: k.control),
+    (lambda p, a: wire.decode_memory(p, 2, LIMITS, robot=1, auth=a), lambda k: k.memory(1, 2)),
+    (lambda p, a: wire.decode_tick(p, 1, LIMITS, auth=a), lambda k: k.tick(1)),
+    (lambda p, a: wire.decode_hello(p, 1, auth=a), lambda k: k.join(1)),
+    (lambda p, a: wire.decode_join(p, 1, NONCE, LIMITS, auth=a), lambda k: k.join(1)),
 ]
 
 leaves = st.one_of(
@@ -395,23 +548,26 @@ matrices = st.sampled_from([(20, 2), (21, 3)]).flatmap(
 values = st.one_of(nested, arrays, matrices)
 
 
-def check(decode, payload: bytes) -> None:
+def check(decode, payload: bytes, auth: wire.Auth | None = None) -> object:
     """Decoding either raises Rejected or returns a message whose numbers are finite."""
     try:
-        msg = decode(payload)
+        msg = decode(payload, auth)
     except Rejected as exc:
         assert exc.reason in wire.REASONS
-        return
+        return exc
     for name in ("x", "u", "rho"):
         if hasattr(msg, name):
             assert np.all(np.isfinite(np.asarray(getattr(msg, name), dtype=float)))
+    return msg
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(payload=st.binary(max_size=300))
 def test_random_bytes_never_get_past_the_validator(payload: bytes) -> None:
-    for decode in DECODERS:
+    for decode, _ in DECODERS:
         check(decode, payload)
+        exc = check(decode, payload, AUTH)
+        assert isinstance(exc, Rejected) and exc.reason in (FORGED, MALFORMED)
 
 
 TEMPLATES = [
@@ -419,18 +575,40 @@ TEMPLATES = [
     (1, good_cmd()),
     (2, good_plan()),
     (3, unpack(wire.encode_control(1, wire.START, spec=IterationSpec(1, LEARNING, "ildmpc")))),
-    (4, unpack(wire.encode_memory(stored()))),
+    (4, unpack(wire.encode_memory(stored(), robot=1))),
+    (5, unpack(wire.encode_tick(1, 3, 7, state=7, plans={0: 6, 2: 5}))),
+    (6, unpack(wire.encode_hello(1, NONCE))),
+    (
+        7,
+        unpack(
+            wire.encode_join(
+                1,
+                NONCE,
+                q=3,
+                k=7,
+                spec=IterationSpec(3, LEARNING, "ildmpc"),
+                state=pack(good_state()),
+            )
+        ),
+    ),
 ]
 FIELDS = [(t, name) for t, (_, body) in enumerate(TEMPLATES) for name in [*body, "mac"]]
 
 
 @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), which=st.sampled_from(FIELDS), how=st.sampled_from(["set", "drop", "poke"]))
+@given(
+    data=st.data(),
+    which=st.sampled_from(FIELDS),
+    how=st.sampled_from(["set", "drop", "poke"]),
+    tagging=st.sampled_from(["none", "run key", "other key", "other key's origin"]),
+)
 def test_well_formed_nonsense_never_gets_past_the_validator(
-    data: st.DataObject, which: tuple[int, str], how: str
+    data: st.DataObject, which: tuple[int, str], how: str, tagging: str
 ) -> None:
     """One field of a valid message replaced, removed, or (in an array) one element of it
-    replaced by anything msgpack can carry."""
+    replaced by anything msgpack can carry; then sent untagged to a receiver that does not
+    check tags, or tagged — under the run's key (the validator must still hold), under
+    another key, or bound to another key expression (both forged) — to one that does."""
     t, field = which
     index, template = TEMPLATES[t]
     body = {k: (list(v) if isinstance(v, list) else v) for k, v in template.items()}
@@ -447,4 +625,13 @@ def test_well_formed_nonsense_never_gets_past_the_validator(
             array[i] = data.draw(leaves)
     else:
         body[field] = data.draw(values)
-    check(DECODERS[index], pack(body))
+    decode, origin = DECODERS[index]
+    if tagging == "none":
+        check(decode, pack(body))
+        return
+    signer = AUTH if tagging != "other key" else OTHER_KEY
+    where = origin(AUTH.keys) if tagging != "other key's origin" else AUTH.keys.cmd(4)
+    payload = signer.seal(where, dict(body))
+    result = check(decode, payload, AUTH)
+    if tagging != "run key":
+        assert isinstance(result, Rejected) and result.reason in (FORGED, MALFORMED)
