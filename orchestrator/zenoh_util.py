@@ -24,6 +24,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
+from ildmpc import wire
 from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
 from orchestrator.options import positive_int, scenario_from_args
@@ -74,6 +75,64 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
         metavar="FILE",
         help="a JSON5 Zenoh config to start from (deploy/); the endpoint options override it",
     )
+    parser.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the run's message-authentication key (hex, one line; mode 0600)"
+        + ("" if router else "; or --key-fd"),
+    )
+    if not router:
+        parser.add_argument(
+            "--key-fd",
+            type=int,
+            default=None,
+            metavar="FD",
+            help="read the run's key from this inherited file descriptor (the orchestrator's way)",
+        )
+
+
+class RunKeyError(ValueError):
+    """The run key cannot be read: a one-line reason naming the option."""
+
+
+def read_key_file(path: Path) -> bytes:
+    """The key in a key file, which only its owner may read."""
+    try:
+        mode = path.stat().st_mode
+        if mode & 0o077:
+            raise RunKeyError(
+                f"--key-file: {path} is readable by others (mode {mode & 0o777:04o}); chmod 600 it"
+            )
+        return wire.parse_key(path.read_bytes())
+    except OSError as exc:
+        raise RunKeyError(f"--key-file: {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        if isinstance(exc, RunKeyError):
+            raise
+        raise RunKeyError(f"--key-file: {path}: {exc}") from None
+
+
+def read_run_key(args: argparse.Namespace) -> bytes | None:
+    """A child's run key, from `--key-fd` (read to its end, then closed) or `--key-file`."""
+    fd = getattr(args, "key_fd", None)
+    if fd is not None:
+        if fd < 3:
+            raise RunKeyError(f"--key-fd: {fd} is not an inherited descriptor (≥ 3)")
+        chunks = []
+        try:
+            while chunk := os.read(fd, 4096):
+                chunks.append(chunk)
+            os.close(fd)
+            return wire.parse_key(b"".join(chunks))
+        except OSError as exc:
+            raise RunKeyError(f"--key-fd: {fd}: {exc.strerror}") from None
+        except ValueError as exc:
+            raise RunKeyError(f"--key-fd: {fd}: {exc}") from None
+    if args.key_file is not None:
+        return read_key_file(args.key_file)
+    return None
 
 
 def free_endpoint() -> str:
@@ -247,6 +306,18 @@ def run_main(
     args = parser.parse_args(argv)
     configure_child_logging(role, args.verbose)
     install_signal_handlers()
+    try:
+        key = read_run_key(args)
+        if key is None:
+            raise RunKeyError("no run key: give --key-file FILE (or --key-fd FD)")
+    except RunKeyError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        wire.use_key(key, args.run_id or "default")
+    except ValueError as exc:
+        print(f"{parser.prog}: error: --run-id: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         return body(args)
     except ScenarioError as exc:
