@@ -8,6 +8,12 @@ the orchestrator's `memory/<i>/<q>` queryable. Per sample k it waits for its sta
 its neighbours' sample-(k−1) plans (bounded: on timeout it uses the last plan it has,
 shifted), solves, and publishes its plan and its command. This is exactly the
 information pattern of `ildmpc.simulate`, which a lockstep run therefore reproduces.
+
+With the radio relay (`--relay`) its state comes over its state link (`radio/<i>/state`)
+and the relay's tick (`radio/<i>/tick`) starts each sample: the agent decides on what the
+tick names — waiting (bounded) only for messages the tick says were delivered — and, when
+its own state for the sample was lost or is late, on its own prediction of it
+(`ildmpc.radio.OwnState`), which it reports in the command (`predicted`).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from ildmpc.controllers import RobotController, make_controller
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
 from ildmpc.plans import NeighbourPlan, predict
+from ildmpc.radio import OwnState
 from ildmpc.scenario import Scenario
 from ildmpc.wire import (
     STALE,
@@ -34,10 +41,12 @@ from ildmpc.wire import (
     Rejected,
     Rejections,
     StateMsg,
+    TickMsg,
     decode_control,
     decode_memory,
     decode_plan,
     decode_state,
+    decode_tick,
     encode_cmd,
     encode_plan,
     newer,
@@ -78,6 +87,7 @@ class Agent:
         *,
         plan_timeout: float,
         memory_timeout: float,
+        relay: bool = False,
     ) -> None:
         self.scenario = scenario
         self.robot = robot
@@ -112,6 +122,10 @@ class Agent:
         self.status = EXIT_OK
         self.busy_s = 0.0  # wall time in step(), solves included
         self.solve_s = 0.0
+        self.relay = relay
+        self.tick: TickMsg | None = None  # the relay's newest tick
+        self.tick_seen: tuple[int, int] | None = None
+        self.own = OwnState(scenario, robot)
 
     # ------------------------------------------------------------------ events
 
@@ -123,6 +137,8 @@ class Agent:
             self._on_plan(event[1], event[2], event[3])
         elif tag == "control":
             self._on_control(event[1], event[2])
+        elif tag == "tick":
+            self._on_tick(event[1], event[2])
         elif tag == "alive" and not event[2]:
             log.error("agent %d: the orchestrator is gone; stopping", self.robot + 1)
             self.done, self.status = True, EXIT_FAILURE
@@ -136,6 +152,18 @@ class Agent:
             self.rejections.add(key, exc)
             return
         self.state, self.state_seen = msg, (msg.q, msg.k)
+        if msg.q == self.q:
+            self.own.observe(msg.k, msg.x, msg.rho)
+
+    def _on_tick(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_tick(payload, self.robot, self.limits)
+            if not newer(msg.q, msg.k, self.tick_seen) or msg.q < self.q:
+                raise Rejected(STALE, f"tick ({msg.q}, {msg.k}) after {self.tick_seen}")
+        except Rejected as exc:
+            self.rejections.add(key, exc)
+            return
+        self.tick, self.tick_seen = msg, (msg.q, msg.k)
 
     def _on_plan(self, j: int, key: str, payload: bytes) -> None:
         try:
@@ -175,6 +203,10 @@ class Agent:
         self.controller, self.listens_to = controller, tuple(controller.listens_to)
         self.q, self.next_k, self.deadline = spec.q, 0, None
         self.used = dict(self.defaults)
+        self.own.reset()
+        s = self.state
+        if s is not None and s.q == spec.q:  # its state came before the start
+            self.own.observe(s.k, s.x, s.rho)
         for j in self.sources:
             self.buffer[j] = {o: p for o, p in self.buffer[j].items() if o[0] >= spec.q}
         # What the robots that listen to this one use at sample 0.
@@ -214,6 +246,9 @@ class Agent:
 
     def step(self) -> None:
         """Solve the current sample if its state and plans are in (or the wait is over)."""
+        if self.relay:
+            self._step_on_tick()
+            return
         s, c = self.state, self.controller
         if c is None or s is None or s.q != self.q or s.k < self.next_k:
             return
@@ -231,12 +266,54 @@ class Agent:
                 return
             log.debug("agent %d: sample %d: %d plans late", self.robot + 1, k, missing)
         self.deadline = None
+        self._solve(k, np.array(s.x), s.rho, stale=missing, predicted=False)
+
+    def _step_on_tick(self) -> None:
+        """Relay: sample k starts with its tick; decide on what the tick names."""
+        t = self.tick
+        if self.controller is None or t is None or t.q != self.q or t.k < self.next_k:
+            return
+        k, q = t.k, self.q
+        # The tick names what was published before it; wait (bounded) for that to arrive.
+        no_state = t.state >= 0 and (self.state_seen is None or self.state_seen < (q, t.state))
+        no_plans = [
+            j
+            for j, s in t.plans.items()
+            if j in self.listens_to and (self.plan_seen[j] is None or self.plan_seen[j] < (q, s))
+        ]
+        if no_state or no_plans:
+            if self.deadline is None:
+                self.deadline = Deadline(self.plan_timeout)
+                return
+            if not self.deadline.passed():
+                return
+            log.warning(
+                "agent %d: sample %d: what the tick named had not arrived after %g s",
+                self.robot + 1,
+                k,
+                self.plan_timeout,
+            )
+        self.deadline = None
+        s = self.state
+        if s is not None and (s.q, s.k) == (q, k):
+            x, rho, predicted = np.array(s.x), s.rho, False
+        else:
+            x, rho = self.own.estimate(k)  # its state for k was lost or is late
+            predicted = True
+        missing = sum((q, k - 1) not in self.buffer[j] for j in self.listens_to)
+        self._solve(k, x, rho, stale=missing, predicted=predicted)
+
+    def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
+        """Solve sample k from state (x, ρ) and publish the plan and the command."""
+        c = self.controller
+        assert c is not None
         t0 = time.perf_counter()
         self._take_plans(k)
         n_h = c.horizon(k)
         predictions = {j: predict(self.used[j], k, n_h) for j in self.listens_to}
-        result = c.solve(k, np.array(s.x), s.rho, predictions)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, result.rho_plan, s.x))
+        result = c.solve(k, x, rho, predictions)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, result.rho_plan, x))
+        self.own.commanded(k, result.u)
         self.cmd_pub.put(
             encode_cmd(
                 self.robot,
@@ -246,8 +323,9 @@ class Agent:
                 solve_ms=result.solve_ms,
                 residual=result.terminal_residual,
                 status=result.status,
-                stale=missing,
+                stale=stale,
                 rejected=self.rejections.take(),
+                predicted=predicted,
             )
         )
         self.next_k = k + 1
@@ -313,10 +391,12 @@ def serve(args: argparse.Namespace) -> int:
             session,
             plan_timeout=args.plan_timeout,
             memory_timeout=args.memory_timeout,
+            relay=args.relay,
         )
+        state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
-            session.declare_subscriber(keys.state(robot), events.sample_handler("state")),
+            session.declare_subscriber(state_key, events.sample_handler("state")),
             session.liveliness().declare_subscriber(
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
@@ -324,6 +404,8 @@ def serve(args: argparse.Namespace) -> int:
         for j in agent.sources:
             key = keys.radio(robot, j) if args.relay else keys.plan(j)
             subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
+        if args.relay:
+            subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
             while not agent.done:
