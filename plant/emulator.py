@@ -5,22 +5,30 @@ publish the sample-0 states; then, per sample k, wait for every robot's command 
 bounded wait: a robot whose command is missing at the deadline keeps its last one),
 apply them all at once with `ildmpc.model.Plant.step`, and publish the sample-(k+1)
 states. `--realtime` steps at Δt of wall-clock time instead of as soon as every command
-is in. With `--relay`, plans travel through the plant (the emulated radio, plant/radio.py).
+is in. With `--relay` (or `--radio FILE`, the impairments), plans, and the states and
+commands of the agents, travel through the plant's emulated radio (plant/radio.py): then
+every sample has a slot — the initial plans go out in slot −1, before the states of
+sample 0 — and the plant closes slot k (delivers what is due, steps) once every command and
+every plan of sample k has reached it, or after the bounded wait.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
+import tomllib
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from ildmpc.model import Plant
-from ildmpc.scenario import Scenario
+from ildmpc.radio import Medium, RadioConfig, radio_from_dict
+from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
     PLAN,
@@ -35,7 +43,10 @@ from ildmpc.wire import (
     decode_control,
     decode_plan,
     encode_state,
+    encode_tick,
+    newer,
     plan_receivers,
+    plan_sources,
 )
 from orchestrator.zenoh_util import (
     EXIT_BAD_INPUT,
@@ -68,7 +79,7 @@ class PlantEmulator:
         *,
         cmd_timeout: float,
         realtime: bool,
-        relay: bool,
+        radio: RadioConfig | None,
     ) -> None:
         self.scenario = scenario
         self.keys = keys
@@ -85,17 +96,8 @@ class PlantEmulator:
         ]
         self.relay: RadioRelay | None = None
         self.publishers: list[zenoh.Publisher] = list(self.state_pubs)
-        if relay:
-            radio_pubs = {
-                (i, j): session.declare_publisher(keys.radio(i, j), congestion_control=_BLOCK)
-                for j in range(self.n)
-                for i in plan_receivers(scenario, j)
-            }
-            self.publishers += radio_pubs.values()
-            self.relay = RadioRelay(
-                [plan_receivers(scenario, j) for j in range(self.n)],
-                lambda to, sender, payload: radio_pubs[(to, sender)].put(payload),
-            )
+        if radio is not None:
+            self.relay = self._relay(session, radio)
         self.q = -1  # the iteration being run (or last run)
         self.k = 0
         self.active = False
@@ -108,6 +110,34 @@ class PlantEmulator:
         self.deadline: Deadline | None = None
         self.t0 = 0.0
         self.held_total = 0
+        # Relay: the plans of the open slot that have reached the plant, the newest plan
+        # order (q, s) per robot, and initial plans that came before their iteration's start.
+        self.plan_got = [False] * self.n
+        self.plan_seen: list[tuple[int, int] | None] = [None] * self.n
+        self.early: dict[int, tuple[int, bytes]] = {}
+
+    def _relay(self, session: zenoh.Session, radio: RadioConfig) -> RadioRelay:
+        keys, n = self.keys, self.n
+        declare = session.declare_publisher
+        plan_pubs = {
+            (i, j): declare(keys.radio(i, j), congestion_control=_BLOCK)
+            for j in range(n)
+            for i in plan_receivers(self.scenario, j)
+        }
+        state_pubs = [declare(keys.radio_state(i), congestion_control=_BLOCK) for i in range(n)]
+        tick_pubs = [declare(keys.tick(i), congestion_control=_BLOCK) for i in range(n)]
+        self.publishers += [*plan_pubs.values(), *state_pubs, *tick_pubs]
+
+        def tick(to: int, state: int, plans: dict[int, int]) -> None:
+            tick_pubs[to].put(encode_tick(to, self.q, self.k, state=state, plans=plans))
+
+        return RadioRelay(
+            Medium(radio, self.scenario, realtime=self.realtime),
+            [plan_sources(self.scenario, i) for i in range(n)],
+            publish_plan=lambda to, sender, payload: plan_pubs[(to, sender)].put(payload),
+            publish_state=lambda to, payload: state_pubs[to].put(payload),
+            publish_tick=tick,
+        )
 
     # ------------------------------------------------------------------ events
 
@@ -154,64 +184,129 @@ class PlantEmulator:
         except Rejected as exc:
             self._reject(key, exc, robot)
             return
-        self.inputs[robot] = msg.u
         self.got[robot] = True
         self.count += 1
-        if self.count == self.n and not self.realtime:
-            self._step()
+        if self.relay is None:
+            self.inputs[robot] = msg.u
+            if self.count == self.n and not self.realtime:
+                self._step()
+            return
+        self.relay.command(robot, msg.k, msg.u, self._now())
+        self._close_if_complete()
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         robot = None
         try:
             robot = self.keys.robot_of(key, self.n)
-            decode_plan(payload, robot, self.limits)
+            msg = decode_plan(payload, robot, self.limits)
+            if not newer(*msg.order, self.plan_seen[robot]) or msg.q < self.q:
+                raise Rejected(STALE, f"plan {msg.order} after {self.plan_seen[robot]}")
+            if msg.q > self.q and not msg.initial:
+                raise Rejected(RANGE, f"plan {msg.order} ahead of iteration {self.q}")
         except Rejected as exc:
             self._reject(key, exc, robot)
             return
-        if self.relay is not None:
-            self.relay.send(robot, payload, time.monotonic())
+        if self.relay is None:
+            return
+        if msg.q > self.q:  # an initial plan that overtook its iteration's start
+            self.early[robot] = (msg.q, payload)
+            return
+        self.plan_seen[robot] = msg.order
+        self.relay.plan(robot, msg.k, msg.initial, payload, self._now())
+        if self.active and msg.order == (self.q, self.k if self.k >= 0 else -1):
+            self.plan_got[robot] = True
+            self._close_if_complete()
 
     # ------------------------------------------------------------------ stepping
+
+    def _now(self) -> float:
+        """The radio's clock: the open slot in lockstep, seconds in real time."""
+        return time.monotonic() if self.realtime else float(self.k)
 
     def timeout(self) -> float | None:
         """How long the main loop may wait for the next event."""
         waits = []
         if self.active and self.deadline is not None:
             waits.append(self.deadline.left())
-        if self.relay is not None and (due := self.relay.next_due()) is not None:
+        if self.realtime and self.relay is not None and (due := self.relay.next_due()) is not None:
             waits.append(max(0.0, due - time.monotonic()))
         return min(waits) if waits else None
 
     def tick(self) -> None:
-        """Run what is due: delayed radio deliveries, a step whose wait is over."""
-        if self.relay is not None:
+        """Run what is due: real-time radio deliveries, a slot whose wait is over."""
+        if self.realtime and self.relay is not None:
             self.relay.flush(time.monotonic())
         if self.active and self.deadline is not None and self.deadline.passed():
-            self._step()
+            self._close()
 
     def _start(self, q: int) -> None:
         if self.active:
             log.warning("iteration %d starts before iteration %d finished", q, self.q)
-        self.q, self.k, self.active = q, 0, True
+        self.q, self.active = q, True
         self.plant.reset()
+        self.inputs[:] = 0.0
         self.applied[:] = 0.0
         self.held = [False] * self.n
-        if self.relay is not None:
-            self.relay.clear()
         self.t0 = time.monotonic()
-        self._publish_states(self.plant.x, self.plant.rho)
+        if self.relay is None:
+            self.k = 0
+            self._publish_states()
+            return
+        # Slot −1: the agents' initial plans go out before the states of sample 0.
+        self.relay.start(q)
+        self.k = -1
+        self.plan_got = [False] * self.n
+        self.deadline = Deadline(self.cmd_timeout)
+        early, self.early = self.early, {}
+        for robot, (plan_q, payload) in sorted(early.items()):
+            if plan_q == q:
+                self._on_plan(self.keys.plan(robot), payload)
+        self._close_if_complete()
 
-    def _publish_states(self, x: np.ndarray, rho: np.ndarray) -> None:
-        q, k = self.q, self.k
+    def _close_if_complete(self) -> None:
+        """Lockstep relay: close the slot once every plan and command of it is in."""
+        if not self.active or (self.realtime and self.k >= 0):
+            return
+        if all(self.plan_got) and (self.k < 0 or self.count == self.n):
+            self._close()
+
+    def _close(self) -> None:
+        """The slot's wait is over: deliver what is due, then step (or, after slot −1,
+        publish the states of sample 0)."""
+        if self.relay is not None:
+            self.relay.close(self._now())
+            if self.k < 0:
+                self.k = 0
+                self.t0 = time.monotonic()
+                self._publish_states()
+                return
+        self._step()
+
+    def _publish_states(self) -> None:
+        q, k, relay = self.q, self.k, self.relay
+        x, rho = self.plant.x, self.plant.rho
+        payloads = []
         for i, pub in enumerate(self.state_pubs):
             rejected, self.rejected[i] = self.rejected[i], 0
-            pub.put(
-                encode_state(
-                    i, q, k, x[i], rho[i], self.applied[i], held=self.held[i], rejected=rejected
-                )
+            radio = relay.medium.take_counts(i) if relay is not None else None
+            payload = encode_state(
+                i,
+                q,
+                k,
+                x[i],
+                rho[i],
+                self.applied[i],
+                held=self.held[i],
+                rejected=rejected,
+                radio=radio,
             )
+            pub.put(payload)
+            payloads.append(payload)
         if k < self.samples:
+            if relay is not None:
+                relay.open(k, payloads, self._now())
             self.got = [False] * self.n
+            self.plan_got = [False] * self.n
             self.count = 0
             if self.realtime:
                 self.deadline = Deadline(self.t0 + (k + 1) * self.scenario.dt - time.monotonic())
@@ -223,16 +318,23 @@ class PlantEmulator:
 
     def _step(self) -> None:
         """Apply every command for sample k (holding missing ones) and publish k+1."""
+        relay = self.relay
         for i in range(self.n):
-            self.held[i] = not self.got[i]
+            if relay is None:
+                self.held[i] = not self.got[i]
+                if self.held[i]:
+                    self.inputs[i] = self.applied[i]  # hold the last command ([0, 0] at k = 0)
+            else:
+                # The newest command the radio delivered: the one for k, or an older one.
+                self.held[i] = not relay.fresh_command(i, self.k)
+                self.inputs[i] = relay.commands[i]
             if self.held[i]:
-                self.inputs[i] = self.applied[i]  # hold the last command ([0, 0] at k = 0)
                 self.held_total += 1
                 log.debug("iteration %d sample %d: holding robot %d", self.q, self.k, i + 1)
-        x, rho = self.plant.step(self.k, self.inputs)
+        self.plant.step(self.k, self.inputs)
         self.applied[:] = self.inputs
         self.k += 1
-        self._publish_states(x, rho)
+        self._publish_states()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -247,6 +349,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--realtime", action="store_true", help="step at Δt of wall-clock time")
     p.add_argument("--relay", action="store_true", help="carry plans over the radio relay")
+    p.add_argument(
+        "--radio",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the radio's impairments: a JSON or TOML file with a [radio] table (implies --relay)",
+    )
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -258,6 +367,9 @@ def serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"python -m plant: error: --run-id: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    radio = load_radio(args.radio, scenario) if args.radio else None
+    if radio is None and args.relay:
+        radio = RadioConfig()
     events = EventQueue()
     conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
     try:
@@ -272,7 +384,7 @@ def serve(args: argparse.Namespace) -> int:
             session,
             cmd_timeout=args.cmd_timeout,
             realtime=args.realtime,
-            relay=args.relay,
+            radio=radio,
         )
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
@@ -281,7 +393,7 @@ def serve(args: argparse.Namespace) -> int:
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
-        if args.relay:
+        if radio is not None:
             subs.append(
                 session.declare_subscriber(keys.robots(PLAN), events.sample_handler("plan"))
             )
@@ -296,6 +408,8 @@ def serve(args: argparse.Namespace) -> int:
             token.undeclare()
             for entity in [*subs, *emulator.publishers]:
                 entity.undeclare()
+        if emulator.relay is not None and emulator.relay.medium.config.active:
+            log.info("radio: %s", emulator.relay.medium.totals)
         if emulator.rejections.total:
             log.warning(
                 "rejected %d messages: %s",
@@ -303,6 +417,20 @@ def serve(args: argparse.Namespace) -> int:
                 dict(emulator.rejections.by_reason),
             )
     return EXIT_OK
+
+
+def load_radio(path: Path, scenario: Scenario) -> RadioConfig:
+    """The `[radio]` table of a JSON or TOML file (ScenarioError naming the file if bad)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except OSError as exc:
+        raise ScenarioError(str(path), "file", exc.strerror or str(exc)) from None
+    except ValueError as exc:
+        raise ScenarioError(str(path), "file", f"not {path.suffix[1:] or 'JSON'}: {exc}") from None
+    if not isinstance(data, dict) or "radio" not in data:
+        raise ScenarioError(str(path), "radio", "missing")
+    return radio_from_dict(data["radio"], scenario, source=str(path))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
