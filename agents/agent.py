@@ -9,6 +9,12 @@ its neighbours' sample-(k−1) plans (bounded: on timeout it uses the last plan 
 shifted), solves, and publishes its plan and its command. This is exactly the
 information pattern of `ildmpc.simulate`, which a lockstep run therefore reproduces.
 
+When it starts — the first time or after a crash — it asks the orchestrator where the run
+is (`join/<i>`, a query carrying a nonce the reply echoes): if an iteration is under way
+it loads its memory, builds that iteration's controller and joins at the current sample
+(from its newest state, which the reply carries), without waiting for the plans its
+sources made before it was listening (it uses what it has, shifted, counted stale).
+
 With the radio relay (`--relay`) its state comes over its state link (`radio/<i>/state`)
 and the relay's tick (`radio/<i>/tick`) starts each sample: the agent decides on what the
 tick names — waiting (bounded) only for messages the tick says were delivered — and, when
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import secrets
 import sys
 import time
 from collections.abc import Sequence
@@ -28,6 +35,7 @@ import numpy as np
 import zenoh
 
 from ildmpc.controllers import RobotController, make_controller
+from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
 from ildmpc.plans import NeighbourPlan, predict
@@ -43,11 +51,13 @@ from ildmpc.wire import (
     StateMsg,
     TickMsg,
     decode_control,
+    decode_join,
     decode_memory,
     decode_plan,
     decode_state,
     decode_tick,
     encode_cmd,
+    encode_hello,
     encode_plan,
     newer,
     plan_sources,
@@ -126,6 +136,9 @@ class Agent:
         self.tick: TickMsg | None = None  # the relay's newest tick
         self.tick_seen: tuple[int, int] | None = None
         self.own = OwnState(scenario, robot)
+        # A mid-iteration join: plans made up to here were published before this agent was
+        # listening, so it does not wait for them (order (q, s) ≤ this).
+        self.joined: tuple[int, int] | None = None
 
     # ------------------------------------------------------------------ events
 
@@ -181,6 +194,8 @@ class Agent:
         try:
             msg = decode_control(payload)
             if msg.command == START and msg.q <= self.q:
+                if self.joined is not None and msg.q == self.joined[0]:
+                    return  # the start of the iteration it joined, queued behind the join
                 raise Rejected(STALE, f"start of iteration {msg.q}, already at {self.q}")
         except Rejected as exc:
             self.rejections.add(key, exc)
@@ -189,7 +204,41 @@ class Agent:
             log.info("agent %d: %s (%s)", self.robot + 1, msg.command, msg.reason)
             self.done = True
             return
-        spec = msg.spec()
+        self._begin(msg.spec())
+
+    def join(self, attempts: int = 3) -> bool:
+        """Ask the orchestrator where the run is and join it there (or wait for the next
+        start). False if no valid reply came."""
+        key = self.keys.join(self.robot)
+        for attempt in range(attempts):
+            nonce = secrets.token_bytes(16)
+            replies = self.session.get(
+                key, payload=encode_hello(self.robot, nonce), timeout=self.memory_timeout
+            )
+            for reply in replies:
+                if reply.ok is None:
+                    log.warning(
+                        "agent %d: %s: %s", self.robot + 1, key, reply.err.payload.to_string()
+                    )
+                    continue
+                try:
+                    msg = decode_join(reply.ok.payload.to_bytes(), self.robot, nonce, self.limits)
+                except Rejected as exc:
+                    self.rejections.add(key, exc)
+                    continue
+                if msg.running and msg.spec is not None and msg.q > self.q:
+                    log.info(
+                        "agent %d: joins iteration %d at sample %d", self.robot + 1, msg.q, msg.k
+                    )
+                    self._begin(msg.spec, joined_at=msg.k)
+                    if msg.state is not None:
+                        self._on_state(key, msg.state)
+                return True
+            log.warning("agent %d: no answer to its join query (try %d)", self.robot + 1, attempt)
+        return False
+
+    def _begin(self, spec: IterationSpec, joined_at: int | None = None) -> None:
+        """Build iteration `spec`'s controller; `joined_at`: joining it at that sample."""
         if spec.controller == "ildmpc":
             self._load_memory(spec.q)
         controller = make_controller(self.scenario, self.robot, spec, self.learner)
@@ -202,6 +251,7 @@ class Agent:
         controller.reset()
         self.controller, self.listens_to = controller, tuple(controller.listens_to)
         self.q, self.next_k, self.deadline = spec.q, 0, None
+        self.joined = None if joined_at is None else (spec.q, joined_at)
         self.used = dict(self.defaults)
         self.own.reset()
         s = self.state
@@ -209,6 +259,8 @@ class Agent:
             self.own.observe(s.k, s.x, s.rho)
         for j in self.sources:
             self.buffer[j] = {o: p for o, p in self.buffer[j].items() if o[0] >= spec.q}
+        if joined_at:
+            return  # its listeners are past sample 0: an initial plan now would be stale
         # What the robots that listen to this one use at sample 0.
         first = controller.initial_plan()
         x0 = self.scenario.robots[self.robot].x0
@@ -233,7 +285,9 @@ class Agent:
                     )
                     continue
                 try:
-                    return decode_memory(reply.ok.payload.to_bytes(), q, self.limits)
+                    return decode_memory(
+                        reply.ok.payload.to_bytes(), q, self.limits, robot=self.robot
+                    )
                 except Rejected as exc:
                     self.rejections.add(key, exc)
             log.warning("agent %d: no memory for iteration %d (try %d)", self.robot + 1, q, attempt)
@@ -258,7 +312,7 @@ class Agent:
         # The plans made at k − 1 (at k = 0: the initial plans, s = −1).
         want = (self.q, k - 1)
         missing = sum(want not in self.buffer[j] for j in self.listens_to)
-        if missing:
+        if missing and not self._missed(want):
             if self.deadline is None:
                 self.deadline = Deadline(self.plan_timeout)
                 return
@@ -275,11 +329,17 @@ class Agent:
             return
         k, q = t.k, self.q
         # The tick names what was published before it; wait (bounded) for that to arrive.
-        no_state = t.state >= 0 and (self.state_seen is None or self.state_seen < (q, t.state))
+        no_state = (
+            t.state >= 0
+            and (self.state_seen is None or self.state_seen < (q, t.state))
+            and not self._missed((q, t.state))
+        )
         no_plans = [
             j
             for j, s in t.plans.items()
-            if j in self.listens_to and (self.plan_seen[j] is None or self.plan_seen[j] < (q, s))
+            if j in self.listens_to
+            and (self.plan_seen[j] is None or self.plan_seen[j] < (q, s))
+            and not self._missed((q, s))
         ]
         if no_state or no_plans:
             if self.deadline is None:
@@ -302,6 +362,10 @@ class Agent:
             predicted = True
         missing = sum((q, k - 1) not in self.buffer[j] for j in self.listens_to)
         self._solve(k, x, rho, stale=missing, predicted=predicted)
+
+    def _missed(self, order: tuple[int, int]) -> bool:
+        """A message of this order was published before this agent joined: never coming."""
+        return self.joined is not None and order <= self.joined
 
     def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
         """Solve sample k from state (x, ρ) and publish the plan and the command."""
@@ -356,6 +420,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds to wait for a neighbour's plan before shifting the last one (default 2)",
     )
     p.add_argument("--memory-timeout", type=float, default=5.0, help="seconds per memory query")
+    p.add_argument(
+        "--lease",
+        type=int,
+        default=1000,
+        metavar="MS",
+        help="Zenoh link lease: a hung agent loses its liveliness after about this (default 1000)",
+    )
     p.add_argument("--relay", action="store_true", help="take plans from the radio relay")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
@@ -378,6 +449,16 @@ def serve(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     events = EventQueue()
     conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
+    # The lease this client announces is how long the router waits for a sign of it: a
+    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
+    if not 100 <= args.lease <= 600_000:
+        print(
+            f"python -m agents: error: --lease: {args.lease} ms is not 100 … 600000",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    conf.insert_json5("transport/link/tx/lease", str(args.lease))
+    conf.insert_json5("transport/link/tx/keep_alive", "4")
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -408,6 +489,8 @@ def serve(args: argparse.Namespace) -> int:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
+            if not agent.join():
+                raise AgentError(f"agent {args.robot}: the orchestrator never answered its join")
             while not agent.done:
                 event = events.get(agent.timeout())
                 if event is not None:
