@@ -34,6 +34,16 @@ class RobotTrajectory:
     stale_plans: int = 0  # neighbour plans that had not arrived in time (shifted instead)
     held_commands: int = 0  # samples at which the plant held this robot's last command
     messages_rejected: int = 0
+    # Samples at which its own state had not reached the robot (it acted on its prediction).
+    states_predicted: int = 0
+    # What the emulated radio (ildmpc.radio) did to this robot's links: plans to it, states
+    # to it, commands from it, lost or delivered late (a late message may still be used).
+    plans_lost: int = 0
+    plans_late: int = 0
+    states_lost: int = 0
+    states_late: int = 0
+    commands_lost: int = 0
+    commands_late: int = 0
 
     @classmethod
     def empty(cls, samples: int) -> RobotTrajectory:
@@ -47,7 +57,9 @@ class RobotTrajectory:
 
     @property
     def messages_lost(self) -> int:
-        return self.stale_plans + self.held_commands
+        """Messages that had not reached their receiver in time for their sample (lost or
+        late, by the radio or the network): stale plans, held commands, predicted states."""
+        return self.stale_plans + self.held_commands + self.states_predicted
 
 
 @dataclass

@@ -10,6 +10,19 @@ import numpy as np
 from ildmpc.memory import Iteration
 
 SCHEMA = 1
+# The RobotTrajectory counters of missing messages, per iteration in the summary (totals,
+# and per robot under "per_robot").
+DEGRADATION = (
+    "stale_plans",
+    "held_commands",
+    "states_predicted",
+    "plans_lost",
+    "plans_late",
+    "states_lost",
+    "states_late",
+    "commands_lost",
+    "commands_late",
+)
 
 
 def iteration_summary(it: Iteration) -> dict[str, Any]:
@@ -25,6 +38,11 @@ def iteration_summary(it: Iteration) -> dict[str, Any]:
         "terminal_residual_max": float(max(np.max(r.terminal_residual) for r in it.robots)),
         "failed_solves": int(sum(r.failed_solves for r in it.robots)),
         "messages_lost": int(sum(r.messages_lost for r in it.robots)),
+        **{name: int(sum(getattr(r, name) for r in it.robots)) for name in DEGRADATION},
+        "per_robot": {
+            name: [int(getattr(r, name)) for r in it.robots]
+            for name in ("messages_lost", *DEGRADATION)
+        },
     }
 
 
