@@ -15,8 +15,9 @@ Tables (schema version 1, in `PRAGMA user_version`):
 - `iterations(q, kind, controller, robots, samples, phi, params, saved_at)`: one row per
   finished iteration; `phi` = Σ_i Φ_i for SQL readers (the exact values are per robot).
 - `trajectories(q, robot, x, rho, u, solve_ms, terminal_residual, cost_to_go, phi,
-  failed_solves, stale_plans, held_commands, messages_rejected)`: one row per robot and
-  iteration; every array column has a `<name>_shape` companion (e.g. "201,3").
+  failed_solves, stale_plans, held_commands, messages_rejected, states_predicted,
+  plans_lost, plans_late, states_lost, states_late, commands_lost, commands_late)`: one row
+  per robot and iteration; every array column has a `<name>_shape` companion (e.g. "201,3").
 """
 
 from __future__ import annotations
@@ -73,12 +74,32 @@ CREATE TABLE IF NOT EXISTS trajectories (
     stale_plans             INTEGER NOT NULL,
     held_commands           INTEGER NOT NULL,
     messages_rejected       INTEGER NOT NULL,
+    states_predicted        INTEGER NOT NULL DEFAULT 0,
+    plans_lost              INTEGER NOT NULL DEFAULT 0,
+    plans_late              INTEGER NOT NULL DEFAULT 0,
+    states_lost             INTEGER NOT NULL DEFAULT 0,
+    states_late             INTEGER NOT NULL DEFAULT 0,
+    commands_lost           INTEGER NOT NULL DEFAULT 0,
+    commands_late           INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (q, robot)
 );
 """
 
 _ARRAYS = ("x", "rho", "u", "solve_ms", "terminal_residual", "cost_to_go")
-_COUNTERS = ("failed_solves", "stale_plans", "held_commands", "messages_rejected")
+_COUNTERS = (
+    "failed_solves",
+    "stale_plans",
+    "held_commands",
+    "messages_rejected",
+    # what the emulated radio did
+    "states_predicted",
+    "plans_lost",
+    "plans_late",
+    "states_lost",
+    "states_late",
+    "commands_lost",
+    "commands_late",
+)
 
 
 class StoreError(ValueError):
