@@ -79,6 +79,9 @@ from orchestrator.zenoh_util import (
 log = logging.getLogger("agent")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+# Queries go to every queryable on the key and every reply comes back unmerged: a rogue
+# queryable's forged reply is then one more reply to reject, never one that hides ours.
+_EVERY_REPLY = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
 
 class AgentError(RuntimeError):
@@ -213,7 +216,10 @@ class Agent:
         for attempt in range(attempts):
             nonce = secrets.token_bytes(16)
             replies = self.session.get(
-                key, payload=encode_hello(self.robot, nonce), timeout=self.memory_timeout
+                key,
+                payload=encode_hello(self.robot, nonce),
+                timeout=self.memory_timeout,
+                **_EVERY_REPLY,
             )
             for reply in replies:
                 if reply.ok is None:
@@ -278,7 +284,7 @@ class Agent:
     def _fetch(self, q: int) -> StoredIteration:
         key = self.keys.memory(self.robot, q)
         for attempt in range(3):
-            for reply in self.session.get(key, timeout=self.memory_timeout):
+            for reply in self.session.get(key, timeout=self.memory_timeout, **_EVERY_REPLY):
                 if reply.ok is None:
                     log.warning(
                         "agent %d: %s: %s", self.robot + 1, key, reply.err.payload.to_string()
