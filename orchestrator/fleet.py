@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ import zenoh
 
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
+from ildmpc.radio import COUNTERS
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult
 from ildmpc.wire import (
@@ -77,6 +79,7 @@ class FleetConfig:
     zenoh_config: Path | None = None
     realtime: bool = False
     relay: bool = False
+    radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
     plan_timeout: float = 2.0
     cmd_timeout: float = 2.0
     startup_timeout: float = 60.0
@@ -120,6 +123,8 @@ class _Collector:
         self.got_cmd = np.zeros((n, t), dtype=bool)
         self.failed = [0] * n
         self.stale = [0] * n
+        self.predicted = [0] * n
+        self.radio: list[Counter[str]] = [Counter() for _ in range(n)]
         self.rejected = [0] * n
         self.states_left = n * (t + 1)
         self.cmds_left = n * t
@@ -134,6 +139,8 @@ class _Collector:
                 terminal_residual=self.residual[i].copy(),
                 failed_solves=self.failed[i],
                 stale_plans=self.stale[i],
+                states_predicted=self.predicted[i],
+                **{name: self.radio[i][name] for name in COUNTERS},
                 held_commands=int(self.held[i].sum()),
                 messages_rejected=self.rejected[i],
             )
@@ -236,7 +243,7 @@ class Fleet:
         cfg = self.config
         argv = [sys.executable, "-m", module, *extra, "--connect", self.endpoint]
         argv += ["--run-id", cfg.run_id, *cfg.scenario_argv]
-        if cfg.relay:
+        if cfg.relay or cfg.radio is not None:
             argv.append("--relay")
         if cfg.verbose:
             argv.append("-" + "v" * cfg.verbose)
@@ -246,6 +253,8 @@ class Fleet:
         cfg = self.config
         env = {**os.environ, **_CHILD_ENV}
         plant = self._child_argv("plant", "--cmd-timeout", str(cfg.cmd_timeout))
+        if cfg.radio is not None:
+            plant += ["--radio", str(cfg.radio)]
         if cfg.realtime:
             plant.append("--realtime")
         todo = [("plant", self.keys.alive("plant"), plant)]
@@ -403,6 +412,7 @@ class Fleet:
             col.u[i, k - 1] = msg.u
             col.held[i, k - 1] = msg.held
         col.rejected[i] += msg.rejected
+        col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         return k
 
     def _on_cmd(self, col: _Collector, q: int, key: str, payload: bytes) -> None:
@@ -422,6 +432,7 @@ class Fleet:
         col.residual[i, k] = msg.residual
         col.failed[i] += msg.status != "solved"
         col.stale[i] += msg.stale
+        col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected
 
     # ------------------------------------------------------------------ the end
