@@ -4,16 +4,23 @@ Zenoh, with the orchestrator as their router (orchestrator/fleet.py does the wor
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import re
 import secrets
 import signal
+import tomllib
 from datetime import datetime
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.console import Console
 
 from ildmpc.memory import Iteration
-from ildmpc.summary import run_summary
+from ildmpc.radio import RadioConfig, radio_from_dict
+from ildmpc.scenario import Scenario
+from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.cli import BadInput
 from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
@@ -44,6 +51,104 @@ def positive_seconds(text: str) -> float:
     return value
 
 
+def _number(kind: str, low: float, high: float) -> Any:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {kind}, got {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"must be {kind} in [{low:g}, {high:g}], got {text!r}")
+        return value
+
+    return parse
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}")
+    return value
+
+
+# The impairment options and the [radio] fields they set.
+_RADIO_FLAGS = {
+    "latency": "latency_ms",
+    "jitter": "jitter_ms",
+    "loss": "loss",
+    "burst": "burst",
+    "seed": "seed",
+    "impair": "impair",
+}
+
+
+def add_radio_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "radio impairments (any of them turns the plant's radio relay on; ildmpc/radio.py)"
+    )
+    ms = _number("milliseconds", 0.0, 3.6e6)
+    g.add_argument("--latency", type=ms, metavar="MS", help="fixed latency of a link (ms)")
+    g.add_argument(
+        "--jitter", type=ms, metavar="MS", help="jitter, uniform in [0, MS], added to the latency"
+    )
+    g.add_argument(
+        "--loss", type=_number("a probability", 0.0, 1.0), metavar="P", help="loss probability"
+    )
+    g.add_argument(
+        "--burst",
+        type=_number("a mean burst length in messages (0: Bernoulli)", 0.0, 1e6),
+        metavar="LEN",
+        help="Gilbert–Elliott loss with this mean burst length (default: Bernoulli loss)",
+    )
+    g.add_argument("--seed", type=_seed, metavar="S", help="the radio's seed (default 0)")
+    g.add_argument(
+        "--impair",
+        metavar="LINKS",
+        help="which links the options impair: plans (default), states, commands, all, or a "
+        "comma list",
+    )
+    g.add_argument(
+        "--radio",
+        type=Path,
+        metavar="FILE",
+        help="a TOML (or JSON) file whose [radio] table sets the impairments, with per-link "
+        "[[radio.links]] entries (e.g. an experiment file); the options above override it",
+    )
+
+
+def radio_from_args(args: argparse.Namespace, scenario: Scenario) -> RadioConfig | None:
+    """The run's radio, or None when no impairment option (nor --relay) was given."""
+    flags = {
+        field: getattr(args, flag)
+        for flag, field in _RADIO_FLAGS.items()
+        if getattr(args, flag, None) is not None
+    }
+    path: Path | None = getattr(args, "radio", None)
+    if not flags and path is None:
+        return RadioConfig() if args.relay else None
+    table: dict[str, Any] = {}
+    source = "launch options"
+    if path is not None:
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+            data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        except OSError as exc:
+            raise BadInput(f"--radio: {path}: {exc.strerror or exc}") from None
+        except ValueError as exc:
+            raise BadInput(f"--radio: {path}: not TOML or JSON: {exc}") from None
+        if not isinstance(data.get("radio"), dict):
+            raise BadInput(f"--radio: {path}: no [radio] table")
+        table = dict(data["radio"])
+        if flags:
+            source += " and launch options"
+    table.update(flags)
+    return radio_from_dict(table, scenario, source=source)
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "launch",
@@ -55,6 +160,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--realtime", action="store_true", help="pace the plant at Δt of wall-clock time"
     )
     p.add_argument("--relay", action="store_true", help="carry plans over the plant's radio relay")
+    add_radio_options(p)
     p.add_argument(
         "--no-dashboard",
         action="store_true",
@@ -122,6 +228,7 @@ def percentile(values: list[float], p: float) -> float:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     scenario = config.scenario
+    radio = radio_from_args(args, scenario)
     out = args.out or default_out("launch", scenario)
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
@@ -174,7 +281,12 @@ def run(args: argparse.Namespace) -> int:
             iterations=config.iterations,
             mode="launch",
             run_id=config.run_id,
+            seed=None if radio is None else radio.seed,
+            impairments=None if radio is None else radio.as_dict(),
         )
+        if radio is not None:  # what the plant's radio reads, and a record
+            config.relay, config.radio = True, out / "radio.json"
+            config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
         try:
             try:
@@ -208,6 +320,12 @@ def run(args: argparse.Namespace) -> int:
         messages_rejected={
             "orchestrator": fleet.rejections.total,
             "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
+        },
+        radio=None if radio is None else radio.as_dict(),
+        messages_lost=int(sum(r.messages_lost for it in result.iterations for r in it.robots)),
+        degradation={
+            name: int(sum(getattr(r, name) for it in result.iterations for r in it.robots))
+            for name in DEGRADATION
         },
     )
     for entry, it in zip(summary["iterations"], result.iterations, strict=True):
