@@ -127,14 +127,13 @@ class LinkModel:
         return _ceil_samples(self.latency_ms, step_ms), _ceil_samples(self.jitter_ms, step_ms)
 
     def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
+        """The model's fields as a `[radio]` table writes them (burst 0: Bernoulli)."""
+        return {
             "latency_ms": self.latency_ms,
             "jitter_ms": self.jitter_ms,
             "loss": self.loss,
+            "burst": 0.0 if self.burst is None else self.burst,
         }
-        if self.burst is not None:
-            out["burst"] = self.burst
-        return out
 
 
 PERFECT = LinkModel()
@@ -266,8 +265,7 @@ def _number(source: str, name: str, value: Any) -> float:
 def _model(
     source: str, prefix: str, data: Mapping[str, Any], base: LinkModel, *, burst_zero: bool
 ) -> LinkModel:
-    values = base.as_dict()
-    values.setdefault("burst", None)
+    values: dict[str, Any] = {name: getattr(base, name) for name in _MODEL_FIELDS}
     for name in _MODEL_FIELDS:
         if name in data:
             number = _number(source, prefix + name, data[name])

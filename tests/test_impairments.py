@@ -1,0 +1,350 @@
+"""The radio's impairments: the seeded link models converge to what they are configured
+with, latency counts in whole samples in lockstep, every fate is a function of the seed
+and the message alone, bad settings are one-line bad input — and, with real processes,
+a lossy run completes with finite Φ and counts what it lost, and the same seed gives the
+same run bit for bit."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from netutil import PATIENT, launch_argv, running, summary
+
+from ildmpc.model import nominal_model
+from ildmpc.radio import (
+    COMMANDS,
+    PLANS,
+    PLANT,
+    STATES,
+    LinkModel,
+    LinkModelError,
+    Medium,
+    OwnState,
+    RadioConfig,
+    delay_sequence,
+    link_draws,
+    loss_sequence,
+    parse_impair,
+    radio_from_dict,
+)
+from ildmpc.scenario import ScenarioError, load_scenario
+from orchestrator import cli
+
+SCENARIO = load_scenario("lane-change")
+LONG = 200_000  # messages: the loss rate is then within ±0.005 at 5σ for p ≤ 0.5
+
+
+def bursts(lost: np.ndarray) -> np.ndarray:
+    """The lengths of the runs of consecutive losses."""
+    edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
+    return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+
+
+# --------------------------------------------------------------------------- loss models
+
+
+@pytest.mark.parametrize("p", [0.05, 0.2, 0.4])
+def test_bernoulli_loss_rate_and_its_bursts(p: float) -> None:
+    lost = loss_sequence(LinkModel(loss=p), np.random.default_rng(11), LONG)
+    assert lost.mean() == pytest.approx(p, abs=5 * math.sqrt(p * (1 - p) / LONG))
+    # Independent losses: a burst goes on with probability p, so its mean is 1 / (1 − p).
+    assert bursts(lost).mean() == pytest.approx(1 / (1 - p), rel=0.03)
+
+
+@pytest.mark.parametrize(("p", "burst"), [(0.1, 3.0), (0.2, 5.0), (0.4, 2.0), (0.3, 1.0)])
+def test_gilbert_elliott_loss_rate_and_mean_burst_length(p: float, burst: float) -> None:
+    model = LinkModel(loss=p, burst=burst)
+    lost = loss_sequence(model, np.random.default_rng(5), LONG)
+    runs = bursts(lost)
+    assert lost.mean() == pytest.approx(p, rel=0.05)
+    assert runs.mean() == pytest.approx(burst, rel=0.05)
+    if burst > 1:
+        # Bursty indeed: longer runs than independent losses at the same rate would give.
+        assert runs.mean() > 1 / (1 - p) * 1.2
+
+
+def test_no_loss_loses_nothing_and_total_loss_everything() -> None:
+    rng = np.random.default_rng(0)
+    assert not loss_sequence(LinkModel(), rng, 1000).any()
+    assert not loss_sequence(LinkModel(loss=0.0, burst=4.0), rng, 1000).any()
+    assert loss_sequence(LinkModel(loss=1.0), rng, 1000).all()
+
+
+@pytest.mark.parametrize(
+    ("fields", "bad"),
+    [
+        ({"loss": 1.5}, "loss"),
+        ({"loss": -0.1}, "loss"),
+        ({"latency_ms": math.nan}, "latency_ms"),
+        ({"jitter_ms": -1.0}, "jitter_ms"),
+        ({"burst": 0.5, "loss": 0.1}, "burst"),
+        ({"burst": 2.0, "loss": 0.9}, "loss"),  # a mean burst of 2 allows loss ≤ 2/3
+        ({"burst": 3.0, "loss": 1.0}, "loss"),
+    ],
+)
+def test_impossible_link_models_name_their_field(fields: dict, bad: str) -> None:
+    with pytest.raises(LinkModelError) as err:
+        LinkModel(**fields)
+    assert err.value.field_name == bad
+
+
+# --------------------------------------------------------------------------- latency
+
+
+def test_latency_in_lockstep_is_a_whole_number_of_samples() -> None:
+    dt = SCENARIO.dt  # 0.1 s
+    assert LinkModel(latency_ms=0).delay_samples(dt) == (0, 0)
+    assert LinkModel(latency_ms=1).delay_samples(dt) == (1, 0)  # ⌈1/100⌉: one sample late
+    assert LinkModel(latency_ms=100).delay_samples(dt) == (1, 0)
+    assert LinkModel(latency_ms=300).delay_samples(dt) == (3, 0)  # not 4 from 300/100.000…1
+    assert LinkModel(latency_ms=301, jitter_ms=150).delay_samples(dt) == (4, 2)
+
+
+def test_jitter_draws_every_whole_sample_from_latency_to_latency_plus_jitter() -> None:
+    model = LinkModel(latency_ms=100, jitter_ms=200)
+    samples, seconds = delay_sequence(model, np.random.default_rng(3), 30_000, 0.1)
+    assert set(samples.tolist()) == {1, 2, 3}
+    counts = np.bincount(samples)[1:] / len(samples)
+    np.testing.assert_allclose(counts, 1 / 3, atol=0.02)  # uniform over 0 … 2 samples
+    assert seconds.min() >= 0.1 and seconds.max() <= 0.3  # real time: 100 … 300 ms
+
+
+def test_a_medium_delivers_in_slot_s_plus_delay() -> None:
+    config = RadioConfig(impair=frozenset({STATES}), default=LinkModel(latency_ms=200))
+    medium = Medium(config, SCENARIO)
+    medium.start(0)
+    medium.send(STATES, PLANT, 2, 5, b"state 5", now=5)
+    assert medium.due(STATES, 6) == []
+    (got,) = medium.due(STATES, 7)
+    assert (got.receiver, got.index, got.payload) == (2, 5, b"state 5")
+    assert medium.take_counts(2) == {"states_late": 1}
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+def test_draws_depend_on_the_seed_the_link_and_the_iteration_only() -> None:
+    model = LinkModel(latency_ms=50, jitter_ms=300, loss=0.3, burst=3.0)
+    link = (PLANS, 1, 0)
+
+    def draws(seed: int = 1, link: tuple = link, q: int = 0):  # type: ignore[type-arg]
+        d = link_draws(model, seed, link, q, 500, 0.1)
+        return np.concatenate([d.lost, d.samples, d.seconds])
+
+    np.testing.assert_array_equal(draws(), draws())
+    for other in (
+        draws(seed=2),
+        draws(link=(PLANS, 0, 1)),
+        draws(link=(STATES, -1, 0)),
+        draws(q=1),
+    ):
+        assert not np.array_equal(draws(), other)
+    # Losses and delays are separate streams: the same messages are lost whatever the delay.
+    lossy = link_draws(LinkModel(loss=0.3), 1, link, 0, 500, 0.1).lost
+    np.testing.assert_array_equal(
+        lossy,
+        link_draws(LinkModel(loss=0.3, latency_ms=300, jitter_ms=100), 1, link, 0, 500, 0.1).lost,
+    )
+
+
+def test_a_message_fate_does_not_depend_on_the_order_links_are_served() -> None:
+    config = RadioConfig(impair=frozenset({PLANS, COMMANDS}), default=LinkModel(loss=0.5))
+    messages = [(PLANS, j, i, k) for k in range(30) for j, i in [(0, 1), (1, 0), (2, 1)]]
+    messages += [(COMMANDS, i, PLANT, k) for k in range(30) for i in range(3)]
+
+    def delivered(order: list) -> set:  # type: ignore[type-arg]
+        medium = Medium(config, SCENARIO)
+        medium.start(4)
+        for kind, j, i, k in order:
+            medium.send(kind, j, i, k, None, now=k)
+        out = {(d.kind, d.sender, d.receiver, d.index) for d in medium.due(PLANS, 99)}
+        return out | {(d.kind, d.sender, d.receiver, d.index) for d in medium.due(COMMANDS, 99)}
+
+    forward = delivered(messages)
+    assert forward == delivered(messages[::-1]) == delivered(sorted(messages, key=lambda m: m[3]))
+    assert 0.35 < len(forward) / len(messages) < 0.65
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+def test_a_radio_table_with_per_link_entries() -> None:
+    table = {
+        "seed": 4,
+        "impair": ["plans", "commands"],
+        "loss": 0.1,
+        "burst": 2,
+        "links": [
+            {"from": 2, "to": 3, "loss": 0.3},
+            {"from": "plant", "to": 1, "latency_ms": 100},
+            {"from": 5, "to": "plant", "loss": 0.5, "burst": 0},
+        ],
+    }
+    config = radio_from_dict(table, SCENARIO)
+    assert config.seed == 4 and config.impair == {PLANS, COMMANDS}
+    assert config.model((PLANS, 1, 2)) == LinkModel(loss=0.3, burst=2.0)  # inherits the burst
+    assert config.model((PLANS, 0, 1)) == LinkModel(loss=0.1, burst=2.0)
+    # The states are not impaired by default, so robot 1's entry starts from a perfect link.
+    assert config.model((STATES, PLANT, 0)) == LinkModel(latency_ms=100)
+    assert config.model((STATES, PLANT, 1)) == LinkModel()
+    assert config.model((COMMANDS, 4, PLANT)) == LinkModel(loss=0.5)  # burst 0: Bernoulli
+    assert radio_from_dict(config.as_dict(), SCENARIO) == config  # the record reads back
+    assert config.active and not RadioConfig().active
+
+
+@pytest.mark.parametrize(
+    ("table", "field"),
+    [
+        ({"loss": 2}, "radio.loss"),
+        ({"loss": "lots"}, "radio.loss"),
+        ({"burst": 3, "loss": 0.8}, "radio.loss"),
+        ({"seed": -1}, "radio.seed"),
+        ({"impair": "everything"}, "radio.impair"),
+        ({"speed": 1}, "radio.speed"),
+        ({"links": [{"from": 3, "to": 5}]}, "radio.links[0].to"),  # 5 does not take 3's plans
+        ({"links": [{"from": 9, "to": 1}]}, "radio.links[0].from"),
+        ({"links": [{"to": 1}]}, "radio.links[0].from"),
+        ({"links": [{"from": "plant", "to": "plant"}]}, "radio.links[0].to"),
+        ({"links": [{"from": 2, "to": 1}, {"from": 2, "to": 1}]}, "radio.links[1].from"),
+        ({"links": [{"from": 2, "to": 1, "loss": 1.2}]}, "radio.links[0].loss"),
+        ({"links": [{"from": 2, "to": 1, "colour": 1}]}, "radio.links[0].colour"),
+    ],
+)
+def test_a_bad_radio_table_names_its_field(table: dict, field: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        radio_from_dict(table, SCENARIO, source="x.toml")
+    assert err.value.field_name == field and err.value.source == "x.toml"
+
+
+def test_impair_names() -> None:
+    assert parse_impair("all") == {PLANS, STATES, COMMANDS}
+    assert parse_impair("plans,commands") == {PLANS, COMMANDS}
+    assert parse_impair(["states"]) == {STATES}
+    assert parse_impair("none") == frozenset()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--loss", "1.5"],
+        ["--loss", "x"],
+        ["--latency", "-5"],
+        ["--jitter", "inf"],
+        ["--burst", "2", "--loss", "0.9"],
+        ["--burst", "0.5"],
+        ["--seed", "-1"],
+        ["--impair", "radio"],
+        ["--radio", "no-such-file.toml"],
+    ],
+)
+def test_bad_impairment_options_are_one_line_and_status_2(
+    tmp_path: Path, args: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        status = cli.main(["launch", "--out", str(tmp_path / "r"), *args])
+    except SystemExit as exc:  # argparse's own errors
+        status = exc.code
+    assert status == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_bad_radio_file_names_the_file_and_the_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    radio = tmp_path / "radio.toml"
+    radio.write_text("[radio]\nloss = 0.1\n[[radio.links]]\nfrom = 1\nto = 4\n")
+    assert cli.main(["launch", "--out", str(tmp_path / "r"), "--radio", str(radio)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{radio}: radio.links[0].to: robot 4 does not take robot 1's plans" in err
+
+
+# --------------------------------------------------------------------------- own state
+
+
+def test_own_state_rolls_the_newest_state_forward_with_the_commanded_inputs() -> None:
+    robot = SCENARIO.robots[1]
+    own = OwnState(SCENARIO, 1)
+    x, rho = own.estimate(0)
+    np.testing.assert_array_equal(x, robot.x0)
+    assert rho == robot.rho0
+    model = nominal_model(robot, SCENARIO.dt)
+    inputs = [np.array([0.1 * k, -0.05 * k]) for k in range(6)]
+    for k, u in enumerate(inputs):
+        own.commanded(k, u)
+    own.observe(2, [0.5, -0.2, 0.1], 3.0)
+    own.observe(1, [9.0, 9.0, 9.0], 9.0)  # an older state changes nothing
+    want_x, want_rho = np.array([0.5, -0.2, 0.1]), 3.0
+    for k in (2, 3, 4):
+        want_x, want_rho = model.step(want_x, want_rho, inputs[k])
+    x, rho = own.estimate(5)
+    np.testing.assert_allclose(x, want_x, rtol=0, atol=1e-15)
+    assert rho == pytest.approx(want_rho, abs=1e-15)
+    own.reset()
+    np.testing.assert_array_equal(own.estimate(3)[0], own.estimate(3)[0])
+    assert own.k == 0 and own.inputs == {}
+
+
+# --------------------------------------------------------------------------- real runs
+
+TIMEOUT = 240  # bounds a broken run; never asserted
+SHORT = ["--samples", "30", "--iterations", "1", *PATIENT]
+
+
+def launched(out: Path, *args: str) -> dict:
+    with running(launch_argv(out, *SHORT, *args)) as proc:
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+    assert proc.returncode == 0, stderr
+    return summary(out)
+
+
+def phis(s: dict) -> list[float]:
+    return [it["phi"] for it in s["iterations"]]
+
+
+def test_a_run_at_20_percent_loss_on_the_plan_links_completes_and_counts_it(
+    tmp_path: Path,
+) -> None:
+    a = launched(tmp_path / "a", "--loss", "0.2", "--seed", "7")
+    assert all(math.isfinite(p) for p in phis(a))
+    assert a["radio"]["loss"] == 0.2 and a["radio"]["impair"] == ["plans"]
+    for it in a["iterations"]:
+        assert it["plans_lost"] > 0 and it["stale_plans"] > 0 and it["messages_lost"] > 0
+        assert it["held_commands"] == 0 and it["states_predicted"] == 0  # plans only
+        assert sum(it["per_robot"]["plans_lost"]) == it["plans_lost"]
+    # About a fifth of the plans that crossed the radio: T + 1 per link and iteration.
+    links = sum(
+        len(set(SCENARIO.neighbours(i)) | set(SCENARIO.out_neighbours(i))) for i in range(5)
+    )
+    crossed = len(a["iterations"]) * links * 31
+    assert 0.12 < a["degradation"]["plans_lost"] / crossed < 0.28
+    assert (tmp_path / "a" / "radio.json").is_file()
+
+    # The same seed: the same run, bit for bit. Another seed: another run.
+    b = launched(tmp_path / "b", "--loss", "0.2", "--seed", "7")
+    assert phis(b) == phis(a)
+    assert b["degradation"] == a["degradation"]
+    c = launched(tmp_path / "c", "--loss", "0.2", "--seed", "8")
+    assert phis(c) != phis(a)
+
+
+def test_a_run_with_every_link_lossy_and_late_terminates_with_finite_phi(tmp_path: Path) -> None:
+    radio = tmp_path / "radio.toml"
+    radio.write_text(
+        "[radio]\nimpair = 'all'\nloss = 0.3\nburst = 3\nseed = 2\n"
+        "[[radio.links]]\nfrom = 'plant'\nto = 2\nlatency_ms = 100\njitter_ms = 100\n"
+        "[[radio.links]]\nfrom = 4\nto = 'plant'\nlatency_ms = 150\n"
+    )
+    s = launched(tmp_path / "run", "--radio", str(radio))
+    assert all(math.isfinite(p) for p in phis(s))
+    d = s["degradation"]
+    for name in ("plans_lost", "states_lost", "commands_lost", "states_late", "commands_late"):
+        assert d[name] > 0, name
+    assert d["states_predicted"] >= d["states_lost"] and d["held_commands"] >= d["commands_lost"]
+    # Only robot 2's state link and robot 4's command link are late.
+    assert sum(it["per_robot"]["states_late"][1] for it in s["iterations"]) == d["states_late"]
+    assert sum(it["per_robot"]["commands_late"][3] for it in s["iterations"]) == d["commands_late"]
