@@ -1,13 +1,22 @@
 """The orchestrator's side of the networked run: the embedded router, the child processes,
-supervision, and the iteration loop over the `control` key.
+supervision and restarts, and the iteration loop over the `control` key.
 
 `Fleet.run()` opens a Zenoh session in router mode on loopback, spawns the plant emulator
-and one agent per robot (subprocess: never a fork after Zenoh has started), waits until
-each has declared its liveliness token, then runs the Schedule: per iteration it publishes
+and one agent per robot (subprocess: never a fork after Zenoh has started), each with the
+run's message-authentication key on an inherited pipe (never on the command line, never on
+the wire), waits until the plant's liveliness token is up and every agent has joined (its
+authenticated `join/<i>` query), then runs the Schedule: per iteration it publishes
 `control` start, collects the states (from the plant) and the commands (from the agents),
 builds the `Iteration`, evaluates Φ, stores it (one transaction) and serves it on the
-`memory/<i>/<q>` queryable. A child that exits or loses its liveliness fails the run at
-once; every child is gone when `run` returns or raises, whatever the reason.
+`memory/<i>/<q>` queryable.
+
+Supervision: an agent that exits, or whose liveliness token goes (a hung agent: after its
+1 s lease), is dead; a process still there is killed with SIGKILL, and a new agent is
+started in its place (at most `max_restarts` in a run). It joins the run where it is — its
+memory from the queryable, the current iteration and its newest state from the join reply
+— while the plant holds its last command (counted in the iteration memory as held
+commands). The plant dying fails the run. Every child is gone when `run` returns or
+raises, whatever the reason.
 """
 
 from __future__ import annotations
@@ -20,10 +29,11 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -41,14 +51,19 @@ from ildmpc.wire import (
     START,
     STATE,
     STOP,
+    Auth,
     Keys,
     Limits,
     Rejected,
     Rejections,
     decode_cmd,
+    decode_hello,
     decode_state,
     encode_control,
+    encode_join,
     encode_memory,
+    format_key,
+    new_key,
 )
 from orchestrator.store import IterationStore
 from orchestrator.zenoh_util import Deadline, EventQueue, free_endpoint, zenoh_config
@@ -59,6 +74,9 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
+# A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
+STARTING, UP, GONE = "starting", "up", "gone"
+
 
 class FleetFailure(RuntimeError):
     """The networked run cannot go on (a child died, hung or never came up)."""
@@ -66,6 +84,22 @@ class FleetFailure(RuntimeError):
 
 class ListenError(FleetFailure):
     """The router could not listen on the endpoint it was given."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault to inject: send `signal` to robot `robot`'s agent (0-based) when the first
+    state of sample k of iteration q reaches the orchestrator (experiments, tests)."""
+
+    robot: int
+    q: int
+    k: int
+    signal: int = signal.SIGKILL
+
+    def __str__(self) -> str:
+        return (
+            f"{signal.Signals(self.signal).name} to agent {self.robot + 1} at ({self.q}, {self.k})"
+        )
 
 
 @dataclass
@@ -76,7 +110,8 @@ class FleetConfig:
     iterations: int
     run_id: str
     listen: str | None = None  # None: tcp/127.0.0.1:<a free port>
-    zenoh_config: Path | None = None
+    zenoh_config: Path | None = None  # the router's base config (e.g. deploy/, --secure)
+    child_configs: dict[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
@@ -85,6 +120,10 @@ class FleetConfig:
     startup_timeout: float = 60.0
     stall_timeout: float = 30.0  # no new state for this long: the run is hung
     cmd_grace: float = 2.0  # after the last state, wait this long for missing commands
+    key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
+    max_restarts: int = 3  # agent restarts allowed in the run
+    lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
+    faults: Sequence[Fault] = ()
     verbose: int = 0
 
 
@@ -93,7 +132,36 @@ class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
     proc: subprocess.Popen
+    robot: int | None = None  # 0-based, for an agent
+    generation: int = 0  # 0: the first process of this role; n: its n-th replacement
+    state: str = STARTING
+    started: float = field(default_factory=time.monotonic)
     returncode: int | None = None
+
+
+@dataclass
+class Restart:
+    """One agent restart, for the summary and the log."""
+
+    robot: int  # 0-based
+    q: int | None  # the iteration under way (None: between iterations)
+    k: int | None  # the newest sample the orchestrator had seen
+    cause: str
+    detected_s: float  # monotonic time the death was seen
+    killed: bool  # a process was still there (hung) and was killed
+    back_s: float | None = None  # seconds from detection until the new agent joined
+    since_fault_s: float | None = None  # an injected fault (--kill, --hang) → detection
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "robot": self.robot + 1,
+            "q": self.q,
+            "k": self.k,
+            "cause": self.cause,
+            "killed": self.killed,
+            "back_s": self.back_s,
+            "detected_after_s": self.since_fault_s,
+        }
 
 
 @dataclass
@@ -110,6 +178,7 @@ class _Collector:
     residual: np.ndarray = field(init=False)
     got_state: np.ndarray = field(init=False)
     got_cmd: np.ndarray = field(init=False)
+    cmd_done: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         n, t = self.n, self.samples
@@ -121,6 +190,8 @@ class _Collector:
         self.residual = np.zeros((n, t))
         self.got_state = np.zeros((n, t + 1), dtype=bool)
         self.got_cmd = np.zeros((n, t), dtype=bool)
+        # A command is settled when it arrived or the plant held instead (it never will).
+        self.cmd_done = np.zeros((n, t), dtype=bool)
         self.failed = [0] * n
         self.stale = [0] * n
         self.predicted = [0] * n
@@ -128,6 +199,12 @@ class _Collector:
         self.rejected = [0] * n
         self.states_left = n * (t + 1)
         self.cmds_left = n * t
+        self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
+
+    def settle_cmd(self, i: int, k: int) -> None:
+        if not self.cmd_done[i, k]:
+            self.cmd_done[i, k] = True
+            self.cmds_left -= 1
 
     def trajectories(self) -> list[RobotTrajectory]:
         return [
@@ -158,15 +235,25 @@ class Fleet:
         self.n = config.scenario.n
         self.limits = Limits.of(config.scenario)
         self.keys = Keys(config.run_id)
+        self.key = config.key if config.key is not None else new_key()
+        self.auth = Auth(self.key, config.run_id)
         self.events = EventQueue()
         self.rejections = Rejections("orchestrator", log)
-        self.children: list[Child] = []
+        self.children: list[Child] = []  # the current process of each role
+        self.retired: list[Child] = []  # processes replaced by a restart
+        self.restarts: list[Restart] = []
         self.endpoint = ""
         self.session: zenoh.Session | None = None
         self._declared: list = []
         self._control: zenoh.Publisher | None = None
         self._phase = "start-up"
         self._sample_ms: list[float] = []
+        self._running: tuple[IterationSpec, _Collector] | None = None
+        self._sample: int | None = None  # the newest sample seen in the running iteration
+        self._faults = list(config.faults)
+        self._fault_at: dict[int, float] = {}  # robot → when a fault was sent to its agent
+        self._nonces: set[bytes] = set()
+        self._on_event: Callable[[str], None] = lambda text: None
 
     # ------------------------------------------------------------------ the run
 
@@ -175,17 +262,22 @@ class Fleet:
         *,
         on_ready: Callable[[str], None] = lambda endpoint: None,
         on_iteration: Callable[[Iteration], None] = lambda it: None,
+        on_event: Callable[[str], None] = lambda text: None,
+        previous: Sequence[Iteration] = (),
     ) -> RunResult:
+        """Run the schedule from after `previous` (finished iterations, for a resume)."""
         start = time.perf_counter()
         cfg = self.config
-        result = RunResult(self.scenario, cfg.controller)
+        self._on_event = on_event
+        result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
             self._open()
             on_ready(self.endpoint)
             self._spawn()
-            self._wait_until_alive()
+            self._wait_until_up("start-up")
             schedule = Schedule(self.scenario, cfg.controller, cfg.iterations)
             while (spec := schedule.next(result.iterations)) is not None:
+                self._wait_until_up(f"before iteration {spec.q}")
                 it = self._run_iteration(spec)
                 self.store.save_iteration(it)
                 result.iterations.append(it)
@@ -203,6 +295,14 @@ class Fleet:
         """Wall time of each lockstep sample: plant's states for k in → every state k+1 in
         at the orchestrator (which includes every command for k reaching the plant)."""
         return self._sample_ms
+
+    def restarts_in(self, q: int) -> list[int]:
+        """Restarts per robot (0-based index) during iteration q."""
+        counts = [0] * self.n
+        for r in self.restarts:
+            if r.q == q:
+                counts[r.robot] += 1
+        return counts
 
     # ------------------------------------------------------------------ set-up
 
@@ -227,6 +327,7 @@ class Fleet:
                 f"{keys.prefix}/alive/**", ev.liveliness_handler(), history=True
             ),
             s.declare_queryable(f"{keys.prefix}/memory/*/*", lambda query: ev.put("query", query)),
+            s.declare_queryable(f"{keys.prefix}/join/*", lambda query: ev.put("join", query)),
         ]
         # Every state and command of every sample passes here: through channels drained
         # by threads of ours, not callbacks, which would hold up the router's routing.
@@ -239,94 +340,188 @@ class Fleet:
         self._declared.append(s.liveliness().declare_token(keys.alive("orchestrator")))
         log.info("router listening on %s, keys under %s/", self.endpoint, keys.prefix)
 
-    def _child_argv(self, module: str, *extra: str) -> list[str]:
+    def _child_argv(self, module: str, user: str, *extra: str) -> list[str]:
         cfg = self.config
         argv = [sys.executable, "-m", module, *extra, "--connect", self.endpoint]
         argv += ["--run-id", cfg.run_id, *cfg.scenario_argv]
+        if user in cfg.child_configs:
+            argv += ["--zenoh-config", str(cfg.child_configs[user])]
         if cfg.relay or cfg.radio is not None:
             argv.append("--relay")
         if cfg.verbose:
             argv.append("-" + "v" * cfg.verbose)
         return argv
 
-    def _spawn(self) -> None:
+    def _plant_argv(self) -> list[str]:
         cfg = self.config
-        env = {**os.environ, **_CHILD_ENV}
-        plant = self._child_argv("plant", "--cmd-timeout", str(cfg.cmd_timeout))
+        plant = self._child_argv("plant", "plant", "--cmd-timeout", str(cfg.cmd_timeout))
         if cfg.radio is not None:
             plant += ["--radio", str(cfg.radio)]
         if cfg.realtime:
             plant.append("--realtime")
-        todo = [("plant", self.keys.alive("plant"), plant)]
-        for i in range(self.n):
-            argv = self._child_argv(
-                "agents", "--robot", str(i + 1), "--plan-timeout", str(cfg.plan_timeout)
-            )
-            todo.append((f"agent {i + 1}", self.keys.alive("agent", i), argv))
-        for name, token, argv in todo:
-            proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env
-            )
-            child = Child(name, token, proc)
-            self.children.append(child)
-            threading.Thread(
-                target=self._watch, args=(child,), name=f"watch {name}", daemon=True
-            ).start()
-            log.debug("started %s (pid %d)", name, proc.pid)
+        return plant
 
-    def _watch(self, child: Child) -> None:
-        self.events.put("exit", child.name, child.proc.wait())
-
-    def _wait_until_alive(self) -> None:
-        waiting = {c.token: c.name for c in self.children}
-        deadline = Deadline(self.config.startup_timeout)
-        while waiting:
-            event = self.events.get(deadline.left())
-            if event is None:
-                names = ", ".join(sorted(waiting.values()))
-                raise FleetFailure(f"not alive after {self.config.startup_timeout:g} s: {names}")
-            if event[0] == "alive" and event[2]:
-                waiting.pop(event[1], None)
-            else:
-                self._common(event)
-        self._phase = "running"
-        log.info(
-            "fleet alive after %.2f s: plant and %d agents",
-            self.config.startup_timeout - deadline.left(),
-            self.n,
+    def _agent_argv(self, i: int) -> list[str]:
+        cfg = self.config
+        return self._child_argv(
+            "agents",
+            f"robot{i + 1}",
+            "--robot",
+            str(i + 1),
+            "--plan-timeout",
+            str(cfg.plan_timeout),
+            "--lease",
+            str(cfg.lease_ms),
         )
 
+    def _spawn(self) -> None:
+        self.children.append(self._start("plant", self.keys.alive("plant"), self._plant_argv()))
+        for i in range(self.n):
+            self.children.append(self._start_agent(i))
+
+    def _start_agent(self, i: int, generation: int = 0) -> Child:
+        child = self._start(
+            f"agent {i + 1}", self.keys.alive("agent", i), self._agent_argv(i), robot=i
+        )
+        child.generation = generation
+        return child
+
+    def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
+        """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
+        env = {**os.environ, **_CHILD_ENV}
+        read, write = os.pipe()
+        try:
+            os.write(write, format_key(self.key))  # far below a pipe's capacity
+            os.close(write)
+            write = -1
+            proc = subprocess.Popen(
+                [*argv, "--key-fd", str(read)],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                env=env,
+                pass_fds=(read,),
+            )
+        finally:
+            os.close(read)
+            if write >= 0:
+                os.close(write)
+        child = Child(name, token, proc, robot)
+        threading.Thread(
+            target=self._watch, args=(child,), name=f"watch {name}", daemon=True
+        ).start()
+        log.debug("started %s (pid %d)", name, proc.pid)
+        return child
+
+    def _watch(self, child: Child) -> None:
+        self.events.put("exit", child, child.proc.wait())
+
+    def _wait_until_up(self, phase: str) -> None:
+        """Handle events until the plant's token is up and every agent has joined."""
+        waiting = [c for c in self.children if c.state != UP]
+        if not waiting:
+            return
+        deadline = Deadline(self.config.startup_timeout)
+        while waiting := [c for c in self.children if c.state != UP]:
+            event = self.events.get(deadline.left())
+            if event is None:
+                names = ", ".join(c.name for c in waiting)
+                raise FleetFailure(
+                    f"not up {self.config.startup_timeout:g} s {phase}: {names} (no liveliness "
+                    "token or no join)"
+                )
+            self._common(event)
+        if phase == "start-up":
+            self._phase = "running"
+            log.info(
+                "fleet up after %.2f s: plant and %d agents",
+                self.config.startup_timeout - deadline.left(),
+                self.n,
+            )
+
     # ------------------------------------------------------------------ events
+
+    def _current(self, token: str) -> Child | None:
+        return next((c for c in self.children if c.token == token), None)
 
     def _common(self, event: tuple) -> None:
         """Events that mean the same in every phase: queries, deaths, stray messages."""
         tag = event[0]
         if tag == "query":
             self._answer(event[1])
+        elif tag == "join":
+            self._answer_join(event[1])
         elif tag == "exit":
-            self._died(event[1], event[2])
-        elif tag == "alive" and not event[2]:
-            child = next((c for c in self.children if c.token == event[1]), None)
-            if child is not None:
-                # Its exit status, if it has one, says more than the token's loss.
-                with suppress(subprocess.TimeoutExpired):
-                    self._died(child.name, child.proc.wait(timeout=1.0))
-                raise FleetFailure(
-                    f"{child.name} lost its liveliness during {self._phase} (hung or cut off)"
-                )
+            child, code = event[1], event[2]
+            child.returncode = code
+            if child in self.children and child.state != GONE:
+                self._died(child, _how(code))
+        elif tag == "alive":
+            child = self._current(event[1])
+            if child is None:
+                return
+            if event[2]:
+                if child.robot is None and child.state == STARTING:
+                    child.state = UP  # the plant: its token means it can receive
+                return
+            if child.state != UP:
+                return  # a token of the process it replaced, going
+            # Its exit status, if it has one, says more than the token's loss (a process
+            # that exited lost its token a few ms before the kernel reaped it).
+            with suppress(subprocess.TimeoutExpired):
+                code = child.proc.wait(timeout=1.0 if child.robot is None else 0.2)
+                child.returncode = code
+                self._died(child, _how(code))
+                return
+            self._died(child, "lost its liveliness (hung or cut off)")
         elif tag in ("state", "cmd"):
             self.rejections.add(event[1], Rejected(STALE, f"a {tag} between iterations"))
 
-    def _died(self, name: str, code: int) -> None:
-        for c in self.children:
-            if c.name == name:
-                c.returncode = code
-        how = (
-            f"was killed by {signal.Signals(-code).name}"
-            if code < 0 and -code in signal.valid_signals()
-            else f"exited with status {code}"
+    def _where(self) -> str:
+        if self._running is not None and self._sample is not None:
+            return f"{self._phase} (sample {self._sample})"
+        return self._phase
+
+    def _died(self, child: Child, how: str) -> None:
+        """A child is dead (exited, or hung: then killed). The plant fails the run; an agent
+        is replaced while restarts are left."""
+        detected = time.monotonic()
+        killed = False
+        if child.proc.poll() is None:
+            child.proc.kill()  # a hung process: SIGKILL works on a stopped one too
+            child.returncode = child.proc.wait()
+            killed = True
+        child.state = GONE
+        where = self._where()
+        if child.robot is None:
+            raise FleetFailure(f"{child.name} {how} during {where}")
+        cfg = self.config
+        if len(self.restarts) >= cfg.max_restarts:
+            limit = (
+                "restarts are off (--max-restarts 0)"
+                if cfg.max_restarts == 0
+                else f"it would be restart {len(self.restarts) + 1}, --max-restarts is "
+                f"{cfg.max_restarts}"
+            )
+            raise FleetFailure(f"{child.name} {how} during {where}; {limit}")
+        q = None if self._running is None else self._running[0].q
+        restart = Restart(
+            child.robot, q, self._sample if q is not None else None, how, detected, killed
         )
-        raise FleetFailure(f"{name} {how} during {self._phase}")
+        fault_at = self._fault_at.pop(child.robot, None)
+        if fault_at is not None:
+            restart.since_fault_s = detected - fault_at
+        self.restarts.append(restart)
+        replacement = self._start_agent(child.robot, child.generation + 1)
+        self.retired.append(child)
+        self.children[self.children.index(child)] = replacement
+        text = (
+            f"{child.name} {how} during {where}"
+            + ("" if fault_at is None else f", {restart.since_fault_s:.2f} s after the fault")
+            + ("; killed it" if killed else "")
+            + f"; restarting it ({len(self.restarts)} of {cfg.max_restarts})"
+        )
+        log.info("%s", text)
+        self._on_event(text)
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -340,9 +535,46 @@ class Fleet:
             if stored is None:
                 query.reply_err(f"no finished iteration {q} for robot {robot + 1}".encode())
             else:
-                query.reply(key, encode_memory(stored))
+                query.reply(key, encode_memory(stored, robot=robot, auth=self.auth))
         finally:
             query.drop()
+
+    def _answer_join(self, query: zenoh.Query) -> None:
+        """Agent i's join query: where the run is (and, from now on, agent i is up)."""
+        key = str(query.key_expr)
+        try:
+            try:
+                robot = self.keys.robot_of(key, self.n)
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                nonce = decode_hello(payload, robot, auth=self.auth)
+                if nonce in self._nonces:
+                    raise Rejected(STALE, "a join query seen before (a replay)")
+            except Rejected as exc:
+                self.rejections.add(key, exc)
+                query.reply_err(str(exc).encode())
+                return
+            self._nonces.add(nonce)
+            if self._running is not None:
+                spec, col = self._running
+                latest = col.latest[robot]
+                k, state = latest if latest is not None else (0, None)
+                reply = encode_join(
+                    robot, nonce, q=spec.q, spec=spec, k=k, state=state, auth=self.auth
+                )
+            else:
+                reply = encode_join(robot, nonce, q=0, auth=self.auth)
+            query.reply(key, reply)
+        finally:
+            query.drop()
+        child = self._current(self.keys.alive("agent", robot))
+        if child is not None and child.state == STARTING:
+            child.state = UP
+            for r in self.restarts:
+                if r.robot == robot and r.back_s is None:
+                    r.back_s = time.monotonic() - r.detected_s
+                    text = f"{child.name} is back after {r.back_s:.2f} s"
+                    log.info("%s", text)
+                    self._on_event(text)
 
     # ------------------------------------------------------------------ one iteration
 
@@ -354,49 +586,70 @@ class Fleet:
         first_at = np.zeros(samples + 1)
         assert self._control is not None
         self._phase = f"iteration {q}"
+        self._running, self._sample = (spec, col), None
         started = time.perf_counter()
-        self._control.put(encode_control(q, START, spec=spec))
+        self._control.put(encode_control(q, START, spec=spec, auth=self.auth))
         stall = Deadline(cfg.stall_timeout)
         grace: Deadline | None = None
-        while col.states_left or col.cmds_left:
-            wait = stall.left() if grace is None else min(stall.left(), grace.left())
-            event = self.events.get(wait)
-            if event is None:
-                if grace is not None and grace.passed():
-                    log.warning(
-                        "iteration %d: %d commands never reached the orchestrator",
-                        q,
-                        col.cmds_left,
+        try:
+            while col.states_left or col.cmds_left:
+                wait = stall.left() if grace is None else min(stall.left(), grace.left())
+                event = self.events.get(wait)
+                if event is None:
+                    if grace is not None and grace.passed():
+                        log.warning(
+                            "iteration %d: %d commands never reached the orchestrator",
+                            q,
+                            col.cmds_left,
+                        )
+                        break
+                    k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
+                    raise FleetFailure(
+                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample {k_done}"
                     )
-                    break
-                k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
-                raise FleetFailure(
-                    f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample {k_done}"
-                )
-            tag = event[0]
-            if tag == "state":
-                k = self._on_state(col, q, event[1], event[2])
-                if k is not None:
-                    stall = Deadline(cfg.stall_timeout)
-                    states_at[k] += 1
-                    if states_at[k] == 1:
-                        first_at[k] = time.perf_counter()
-                    if states_at[k] == n and k > 0:
-                        self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
-            elif tag == "cmd":
-                self._on_cmd(col, q, event[1], event[2])
-            else:
-                self._common(event)
-            if not col.states_left and col.cmds_left and grace is None:
-                grace = Deadline(cfg.cmd_grace)
+                tag = event[0]
+                if tag == "state":
+                    k = self._on_state(col, q, event[1], event[2])
+                    if k is not None:
+                        stall = Deadline(cfg.stall_timeout)
+                        states_at[k] += 1
+                        if states_at[k] == 1:
+                            first_at[k] = time.perf_counter()
+                            self._sample = k
+                            self._inject(q, k)
+                        if states_at[k] == n and k > 0:
+                            self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
+                elif tag == "cmd":
+                    self._on_cmd(col, q, event[1], event[2])
+                else:
+                    self._common(event)
+                if not col.states_left:
+                    self._running = None  # nothing left to join: the next start will do
+                    if col.cmds_left and grace is None:
+                        grace = Deadline(cfg.cmd_grace)
+        finally:
+            self._running, self._sample = None, None
         it = Iteration(q, spec.kind, spec.controller, col.trajectories(), params=dict(spec.params))
         log.info("iteration %d collected in %.2f s", q, time.perf_counter() - started)
         return it.evaluate(self.scenario)
 
+    def _inject(self, q: int, k: int) -> None:
+        """Send the faults due at the first state of sample k of iteration q."""
+        for fault in [f for f in self._faults if (f.q, f.k) == (q, k)]:
+            self._faults.remove(fault)
+            child = self._current(self.keys.alive("agent", fault.robot))
+            if child is None or child.proc.poll() is not None:
+                continue
+            log.info("fault: %s (pid %d)", fault, child.proc.pid)
+            self._on_event(f"fault: {fault}")
+            with suppress(ProcessLookupError):
+                self._fault_at[fault.robot] = time.monotonic()
+                os.kill(child.proc.pid, fault.signal)
+
     def _on_state(self, col: _Collector, q: int, key: str, payload: bytes) -> int | None:
         try:
             i = self.keys.robot_of(key, self.n)
-            msg = decode_state(payload, i, self.limits)
+            msg = decode_state(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_state[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
                 raise Rejected(reason, f"state ({msg.q}, {msg.k}) during iteration {q}")
@@ -411,14 +664,19 @@ class Fleet:
         if k > 0:
             col.u[i, k - 1] = msg.u
             col.held[i, k - 1] = msg.held
+            if msg.held:
+                col.settle_cmd(i, k - 1)  # the plant held: a command for k − 1 never counts
         col.rejected[i] += msg.rejected
         col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
+        latest = col.latest[i]
+        if latest is None or k > latest[0]:
+            col.latest[i] = (k, payload)
         return k
 
     def _on_cmd(self, col: _Collector, q: int, key: str, payload: bytes) -> None:
         try:
             i = self.keys.robot_of(key, self.n)
-            msg = decode_cmd(payload, i, self.limits)
+            msg = decode_cmd(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_cmd[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
                 raise Rejected(reason, f"command ({msg.q}, {msg.k}) during iteration {q}")
@@ -427,7 +685,7 @@ class Fleet:
             return
         k = msg.k
         col.got_cmd[i, k] = True
-        col.cmds_left -= 1
+        col.settle_cmd(i, k)
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
         col.failed[i] += msg.status != "solved"
@@ -441,7 +699,7 @@ class Fleet:
         """Tell every child the run is over and wait for them to leave."""
         assert self._control is not None
         self._phase = "stop"
-        self._control.put(encode_control(0, STOP, reason="run finished"))
+        self._control.put(encode_control(0, STOP, reason="run finished", auth=self.auth))
         deadline = Deadline(10.0)
         while any(c.returncode is None for c in self.children):
             event = self.events.get(deadline.left())
@@ -449,20 +707,22 @@ class Fleet:
                 log.warning("children still running 10 s after stop; terminating them")
                 return
             if event[0] == "exit":
-                for c in self.children:
-                    if c.name == event[1]:
-                        c.returncode = event[2]
-                        if event[2] != 0:
-                            log.warning("%s exited with status %d after stop", c.name, event[2])
+                child, code = event[1], event[2]
+                child.returncode = code
+                if child in self.children and code != 0:
+                    log.warning("%s exited with status %d after stop", child.name, code)
             elif event[0] == "query":
                 self._answer(event[1])
 
     def _shutdown(self) -> None:
         """Every child gone, every declaration undone, the session closed. Idempotent."""
-        if self._control is not None and any(c.proc.poll() is None for c in self.children):
+        everyone = [*self.children, *self.retired]
+        if self._control is not None and any(c.proc.poll() is None for c in everyone):
             with suppress(zenoh.ZError):
-                self._control.put(encode_control(0, ABORT, reason="orchestrator stopping"))
-        _reap(self.children)
+                self._control.put(
+                    encode_control(0, ABORT, reason="orchestrator stopping", auth=self.auth)
+                )
+        _reap(everyone)
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()
@@ -471,6 +731,14 @@ class Fleet:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+
+def _how(code: int) -> str:
+    return (
+        f"was killed by {signal.Signals(-code).name}"
+        if code < 0 and -code in signal.valid_signals()
+        else f"exited with status {code}"
+    )
 
 
 def _reap(children: list[Child], grace: float = 3.0) -> None:

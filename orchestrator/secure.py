@@ -1,0 +1,319 @@
+"""A locked-down deployment of one run: user/password authentication and access control.
+
+The router (the orchestrator's embedded one, or a separate one) gets a dictionary of
+credentials — one user per process: `plant`, `robot1` … `robot<n>`, `watch` (read only)
+and `orchestrator` (for a router that is not the orchestrator itself) — and an access
+control list with `default_permission: "deny"` that lets each user do exactly what its
+process needs on this run's keys (deploy/README.md lists the rules):
+
+- robot i publishes only its own `robot/<i>/cmd` and `robot/<i>/plan`, declares only its
+  own liveliness token `alive/agent/<i>`, subscribes only to its own state (direct or over
+  its radio links), to `control`, and to the plans of the robots it takes plans from
+  (S_i = N_i ∪ out-neighbours: `robot/<j>/plan` or `radio/<i>/from/<j>`), queries only its
+  own `memory/<i>/*` and `join/<i>`, and watches only the orchestrator's liveliness;
+- the plant publishes the states and the radio keys, subscribes to commands, plans and
+  `control`;
+- `watch` subscribes to states, commands, `control` and liveliness, and publishes nothing;
+- `orchestrator` publishes `control`, answers `memory/*/*` and `join/*`, subscribes to
+  states and commands.
+
+A router's ACL holds for messages that pass through it: every process must be a client of
+it (peers that talk directly bypass it). The orchestrator's own session is inside the
+embedded router, so its rules matter only when the router is a separate process.
+
+`python -m orchestrator.secure --scenario S --run-id ID --out DIR` writes a deployment's
+files (for robots on other hosts); `launch --secure` writes one per run into its run
+directory. Every file is created with mode 0600 in a directory of mode 0700.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ildmpc import wire
+from ildmpc.scenario import Scenario, ScenarioError
+from ildmpc.wire import Keys, plan_receivers, plan_sources
+from orchestrator.zenoh_util import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    OneLineParser,
+    add_child_scenario_arguments,
+    child_scenario,
+)
+
+ROUTER_FILE = "router.json5"
+DICTIONARY_FILE = "passwords.txt"
+KEY_FILE = "run.key"
+
+# Message kinds of Zenoh's access control, by what a process does.
+_PUBLISH = ["put"]
+_SUBSCRIBE_IN, _SUBSCRIBE_OUT = ["declare_subscriber"], ["put"]
+_QUERY_IN, _QUERY_OUT = ["query"], ["reply"]
+_SERVE_IN, _SERVE_OUT = ["declare_queryable", "reply"], ["query"]
+_TOKEN = ["liveliness_token"]
+_WATCH_IN, _WATCH_OUT = (
+    ["declare_liveliness_subscriber", "liveliness_query"],
+    [
+        "liveliness_token",
+        "reply",
+    ],
+)
+
+
+@dataclass(frozen=True)
+class Credentials:
+    user: str
+    password: str
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """The files of one locked-down run."""
+
+    directory: Path
+    router: Path  # the router's config: dictionary, access control
+    clients: dict[str, Path]  # user → its client config (credentials only)
+    key_file: Path | None  # the run's message-authentication key, if written
+
+
+def robot_user(i: int) -> str:
+    """The user of robot i's agent (0-based i; users are 1-based like keys)."""
+    return f"robot{i + 1}"
+
+
+def users(n: int) -> list[str]:
+    return ["orchestrator", "plant", "watch", *(robot_user(i) for i in range(n))]
+
+
+def make_credentials(n: int) -> dict[str, Credentials]:
+    """A fresh random password for every user of a fleet of n robots."""
+    return {user: Credentials(user, secrets.token_urlsafe(24)) for user in users(n)}
+
+
+# --------------------------------------------------------------------------- the rules
+
+
+def _rule(rule_id: str, messages: list[str], flow: str, keys: list[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "messages": messages,
+        "flows": [flow],
+        "permission": "allow",
+        "key_exprs": sorted(set(keys)),
+    }
+
+
+def _both(
+    rule_id: str, ingress: list[str], egress: list[str], keys: list[str]
+) -> list[dict[str, Any]]:
+    """Rules for one thing a client does: its own messages in, the answers out."""
+    return [
+        _rule(f"{rule_id}-in", ingress, "ingress", keys),
+        _rule(f"{rule_id}-out", egress, "egress", keys),
+    ]
+
+
+def access_rules(keys: Keys, scenario: Scenario) -> dict[str, list[dict[str, Any]]]:
+    """Per user, the rules that allow what its process does (everything else is denied)."""
+    p, n = keys.prefix, scenario.n
+    rules: dict[str, list[dict[str, Any]]] = {}
+    for i in range(n):
+        user = robot_user(i)
+        sources = plan_sources(scenario, i)
+        listen = [keys.state(i), keys.control, keys.radio_state(i), keys.tick(i)]
+        listen += [keys.plan(j) for j in sources] + [keys.radio(i, j) for j in sources]
+        rules[user] = [
+            _rule(f"{user}-publish", _PUBLISH, "ingress", [keys.cmd(i), keys.plan(i)]),
+            *_both(f"{user}-subscribe", _SUBSCRIBE_IN, _SUBSCRIBE_OUT, listen),
+            *_both(f"{user}-query", _QUERY_IN, _QUERY_OUT, [f"{p}/memory/{i + 1}/*", keys.join(i)]),
+            _rule(f"{user}-token", _TOKEN, "ingress", [keys.alive("agent", i)]),
+            *_both(f"{user}-liveliness", _WATCH_IN, _WATCH_OUT, [keys.alive("orchestrator")]),
+        ]
+    radio = [keys.radio(i, j) for j in range(n) for i in plan_receivers(scenario, j)]
+    radio += [keys.radio_state(i) for i in range(n)] + [keys.tick(i) for i in range(n)]
+    rules["plant"] = [
+        _rule("plant-publish", _PUBLISH, "ingress", [keys.robots(wire.STATE), *radio]),
+        *_both(
+            "plant-subscribe",
+            _SUBSCRIBE_IN,
+            _SUBSCRIBE_OUT,
+            [keys.control, keys.robots(wire.CMD), keys.robots(wire.PLAN)],
+        ),
+        _rule("plant-token", _TOKEN, "ingress", [keys.alive("plant")]),
+        *_both("plant-liveliness", _WATCH_IN, _WATCH_OUT, [f"{p}/alive/**"]),
+    ]
+    rules["watch"] = [
+        *_both(
+            "watch-subscribe",
+            _SUBSCRIBE_IN,
+            _SUBSCRIBE_OUT,
+            [keys.control, keys.robots(wire.STATE), keys.robots(wire.CMD)],
+        ),
+        *_both(
+            "watch-liveliness",
+            _WATCH_IN,
+            _WATCH_OUT,
+            [f"{p}/alive/**", "ildmpc/*/alive/orchestrator/*"],
+        ),
+    ]
+    rules["orchestrator"] = [
+        _rule("orchestrator-publish", _PUBLISH, "ingress", [keys.control]),
+        *_both(
+            "orchestrator-subscribe",
+            _SUBSCRIBE_IN,
+            _SUBSCRIBE_OUT,
+            [keys.robots(wire.STATE), keys.robots(wire.CMD)],
+        ),
+        *_both("orchestrator-serve", _SERVE_IN, _SERVE_OUT, [f"{p}/memory/*/*", f"{p}/join/*"]),
+        _rule("orchestrator-token", _TOKEN, "ingress", [keys.alive("orchestrator")]),
+        *_both("orchestrator-liveliness", _WATCH_IN, _WATCH_OUT, [f"{p}/alive/**"]),
+    ]
+    return rules
+
+
+def access_control(keys: Keys, scenario: Scenario) -> dict[str, Any]:
+    """The router's `access_control` section: deny by default, each user its own rules."""
+    per_user = access_rules(keys, scenario)
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [rule for rules in per_user.values() for rule in rules],
+        "subjects": [{"id": user, "usernames": [user]} for user in per_user],
+        "policies": [
+            {"id": f"{user}-policy", "rules": [r["id"] for r in rules], "subjects": [user]}
+            for user, rules in per_user.items()
+        ],
+    }
+
+
+def router_config(dictionary: Path, keys: Keys, scenario: Scenario) -> dict[str, Any]:
+    """The router's config: loopback defaults, usrpwd against `dictionary`, the ACL."""
+    return {
+        "mode": "router",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "shared_memory": {"enabled": False},
+            "auth": {"usrpwd": {"dictionary_file": str(dictionary.resolve())}},
+        },
+        "access_control": access_control(keys, scenario),
+    }
+
+
+def client_config(cred: Credentials) -> dict[str, Any]:
+    return {
+        "mode": "client",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "shared_memory": {"enabled": False},
+            "auth": {"usrpwd": {"user": cred.user, "password": cred.password}},
+        },
+    }
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    """A new file only its owner can read (never widened, never following a link)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def _json5(header: str, body: dict[str, Any]) -> bytes:
+    return (f"// {header}\n" + json.dumps(body, indent=2) + "\n").encode()
+
+
+def write_deployment(
+    directory: Path,
+    keys: Keys,
+    scenario: Scenario,
+    *,
+    credentials: dict[str, Credentials] | None = None,
+    key: bytes | None = None,
+) -> Deployment:
+    """Write a run's router config, password dictionary and per-user client configs (and
+    its key file, if `key` is given) into `directory`, which must not hold them yet."""
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    creds = credentials or make_credentials(scenario.n)
+    dictionary = directory / DICTIONARY_FILE
+    _write_private(dictionary, "".join(f"{c.user}:{c.password}\n" for c in creds.values()).encode())
+    router = directory / ROUTER_FILE
+    _write_private(
+        router,
+        _json5(
+            f"Router of run {keys.run_id}: usrpwd + access control (orchestrator/secure.py)",
+            router_config(dictionary, keys, scenario),
+        ),
+    )
+    clients = {}
+    for user, cred in creds.items():
+        path = directory / f"{user}.json5"
+        _write_private(
+            path,
+            _json5(
+                f"Client {user} of run {keys.run_id}; add connect/endpoints", client_config(cred)
+            ),
+        )
+        clients[user] = path
+    key_file = None
+    if key is not None:
+        key_file = directory / KEY_FILE
+        _write_private(key_file, wire.format_key(key))
+    return Deployment(directory, router, clients, key_file)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog="python -m orchestrator.secure",
+        description="Write a locked-down deployment of one run: router config with "
+        "user/password authentication and access control, client configs, run key.",
+    )
+    add_child_scenario_arguments(p)
+    p.add_argument("--run-id", required=True, help="the run's id (its keys' prefix)")
+    p.add_argument("--out", type=Path, required=True, help="a new directory for the files")
+    p.add_argument("--no-key", action="store_true", help="do not write a run key file")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = child_scenario(args)
+        keys = Keys(args.run_id)
+    except ScenarioError as exc:
+        print(f"python -m orchestrator.secure: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as exc:
+        print(f"python -m orchestrator.secure: error: --run-id: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.out.exists() and any(args.out.iterdir()):
+        print(
+            f"python -m orchestrator.secure: error: --out: {args.out} is not empty", file=sys.stderr
+        )
+        return EXIT_BAD_INPUT
+    deployment = write_deployment(
+        args.out, keys, scenario, key=None if args.no_key else wire.new_key()
+    )
+    print(f"router config: {deployment.router}")
+    for user, path in deployment.clients.items():
+        print(f"{user}: {path}")
+    if deployment.key_file is not None:
+        print(f"run key: {deployment.key_file}")
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

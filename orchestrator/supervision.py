@@ -1,0 +1,152 @@
+"""`launch`'s options for faults, restarts and security, and what they add to a run.
+
+- `--max-restarts N`: agent restarts allowed in the run (default 3; 0: a dead agent fails
+  the run at once);
+- `--kill ROBOT@Q:K` / `--hang ROBOT@Q:K` (repeatable): SIGKILL / SIGSTOP robot ROBOT's
+  agent when the first state of sample K of iteration Q reaches the orchestrator (for
+  experiments and tests; q counts every iteration of the schedule, initial runs too);
+- `--lease MS`: the agents' Zenoh lease (a hung agent is dead after about this);
+- `--key-file FILE`: the run's message-authentication key (default: a fresh random one,
+  handed to the children on a pipe; a file for agents on other hosts);
+- `--secure`: a locked-down router with per-run credentials and access control
+  (orchestrator/secure.py), written to `<out>/secure/<run-id>/` with mode 0600.
+
+Also what `resume` needs: the launch options as run metadata (`launch_options`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+from pathlib import Path
+from typing import Any
+
+from ildmpc.wire import Keys
+from orchestrator.cli import BadInput
+from orchestrator.fleet import Fault, Fleet, FleetConfig
+from orchestrator.secure import Deployment, write_deployment
+from orchestrator.zenoh_util import RunKeyError, read_key_file
+
+_FAULT = re.compile(r"(\d+)@(\d+):(\d+)")
+
+
+def fault_spec(text: str) -> tuple[int, int, int]:
+    match = _FAULT.fullmatch(text.strip())
+    if match is None:
+        raise argparse.ArgumentTypeError(
+            f"must be ROBOT@ITERATION:SAMPLE like 3@1:40, got {text!r}"
+        )
+    robot, q, k = (int(g) for g in match.groups())
+    return robot, q, k
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}")
+    return value
+
+
+def add_supervision_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("faults, restarts and security")
+    g.add_argument(
+        "--max-restarts",
+        type=non_negative_int,
+        default=3,
+        metavar="N",
+        help="agent restarts allowed in the run; beyond them it fails (default 3)",
+    )
+    g.add_argument(
+        "--kill",
+        type=fault_spec,
+        action="append",
+        default=[],
+        metavar="ROBOT@Q:K",
+        help="SIGKILL robot ROBOT's agent at sample K of iteration Q (repeatable)",
+    )
+    g.add_argument(
+        "--hang",
+        type=fault_spec,
+        action="append",
+        default=[],
+        metavar="ROBOT@Q:K",
+        help="SIGSTOP robot ROBOT's agent at sample K of iteration Q (repeatable)",
+    )
+    g.add_argument(
+        "--lease",
+        type=int,
+        default=1000,
+        metavar="MS",
+        help="the agents' Zenoh lease in ms: a hung agent is dead after about this (default 1000)",
+    )
+    g.add_argument(
+        "--secure",
+        action="store_true",
+        help="user/password authentication and access control on the router, with "
+        "per-run credentials in <out>/secure/<run-id>/ (mode 0600)",
+    )
+
+
+def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
+    """Fill `config` from the options; bad input raises BadInput (before any file)."""
+    n, samples = config.scenario.n, config.scenario.samples
+    faults = []
+    for flag, sig in (("kill", signal.SIGKILL), ("hang", signal.SIGSTOP)):
+        for robot, q, k in getattr(args, flag, []):
+            if not 1 <= robot <= n:
+                raise BadInput(f"--{flag}: robot {robot} is not one of 1 … {n}")
+            if k >= samples:
+                raise BadInput(f"--{flag}: sample {k} is not one of 0 … {samples - 1}")
+            faults.append(Fault(robot - 1, q, k, sig))
+    if not 100 <= args.lease <= 600_000:
+        raise BadInput(f"--lease: {args.lease} ms is not 100 … 600000")
+    if args.secure and args.zenoh_config is not None:
+        raise BadInput("--secure writes its own router config: leave out --zenoh-config")
+    config.faults = faults
+    config.max_restarts = args.max_restarts
+    config.lease_ms = args.lease
+    if args.key_file is not None:
+        try:
+            config.key = read_key_file(args.key_file)
+        except RunKeyError as exc:
+            raise BadInput(str(exc)) from None
+
+
+def secure_deployment(
+    args: argparse.Namespace, config: FleetConfig, out: Path
+) -> Deployment | None:
+    """With --secure: write the run's credentials and access control under `out` and point
+    the router and every child at them."""
+    if not args.secure:
+        return None
+    deployment = write_deployment(
+        out / "secure" / config.run_id, Keys(config.run_id), config.scenario
+    )
+    config.zenoh_config = deployment.router
+    config.child_configs = dict(deployment.clients)
+    return deployment
+
+
+def launch_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The launch options as JSON-able run metadata (`resume` parses them back)."""
+    options: dict[str, Any] = {}
+    for name, value in vars(args).items():
+        if callable(value) or name in ("out",):
+            continue
+        if isinstance(value, Path):
+            value = str(value.resolve())
+        elif isinstance(value, list | tuple):
+            value = [list(v) if isinstance(v, tuple) else v for v in value]
+        options[name] = value
+    scenario = Path(args.scenario)
+    if scenario.exists():  # a file: absolute, so a resume from elsewhere finds it
+        options["scenario"] = str(scenario.resolve())
+    return options
+
+
+def restart_summary(fleet: Fleet) -> list[dict[str, Any]]:
+    return [r.as_dict() for r in fleet.restarts]
