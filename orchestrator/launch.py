@@ -27,6 +27,13 @@ from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.options import add_scenario_options, default_out
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
+from orchestrator.supervision import (
+    add_supervision_options,
+    apply_supervision,
+    launch_options,
+    restart_summary,
+    secure_deployment,
+)
 from orchestrator.watch import subscribe
 from orchestrator.zenoh_util import (
     EXIT_FAILURE,
@@ -191,6 +198,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=30.0,
         help="seconds without a new state before the run counts as hung",
     )
+    add_supervision_options(p)
     p.set_defaults(run=run)
 
 
@@ -229,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     scenario = config.scenario
     radio = radio_from_args(args, scenario)
+    apply_supervision(args, config)
+    resuming = bool(getattr(args, "resume", False))  # orchestrator/resume.py
     out = args.out or default_out("launch", scenario)
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
@@ -263,7 +273,8 @@ def run(args: argparse.Namespace) -> int:
     except StoreError as exc:
         raise BadInput(str(exc)) from None
     with store:
-        if len(store):
+        previous = store.iterations() if resuming else []
+        if len(store) and not resuming:
             raise BadInput(
                 f"{store.path}: already holds {len(store)} iterations of another run; "
                 "choose another --out"
@@ -283,14 +294,23 @@ def run(args: argparse.Namespace) -> int:
             run_id=config.run_id,
             seed=None if radio is None else radio.seed,
             impairments=None if radio is None else radio.as_dict(),
+            **({} if resuming else {"launch_options": launch_options(args)}),
         )
+        secure = secure_deployment(args, config, out)
+        if secure is not None:
+            console.print(f"secure: credentials and access control in {secure.directory}")
         if radio is not None:  # what the plant's radio reads, and a record
             config.relay, config.radio = True, out / "radio.json"
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
         try:
             try:
-                result = fleet.run(on_ready=ready, on_iteration=progress)
+                result = fleet.run(
+                    on_ready=ready,
+                    on_iteration=progress,
+                    on_event=lambda text: errors.print(f"  {text}"),
+                    previous=previous,
+                )
             finally:
                 if dash is not None:
                     dash.stop()  # leaves the last frame on the screen
@@ -322,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
             "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
         },
         radio=None if radio is None else radio.as_dict(),
+        restarts=restart_summary(fleet),
         messages_lost=int(sum(r.messages_lost for it in result.iterations for r in it.robots)),
         degradation={
             name: int(sum(getattr(r, name) for it in result.iterations for r in it.robots))
@@ -330,6 +351,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for entry, it in zip(summary["iterations"], result.iterations, strict=True):
         entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
+        entry["restarts"] = fleet.restarts_in(it.q)
     path = write_summary(out, summary)
     console.print(phi_table(result.iterations, f"{scenario.name}: {config.controller} (launch)"))
     console.print(
