@@ -220,7 +220,7 @@ async def test_bad_messages_in_a_live_run_are_rejected_and_change_nothing(
 
 def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with running(launch_argv(out, "--samples", "60", *PATIENT)) as proc:
+    with running(launch_argv(out, "--samples", "60", "--max-restarts", "0", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
         kids = children_of(proc.pid)
         assert len(kids) == 6  # the plant and five agents
