@@ -53,10 +53,16 @@ ROUTER_FILE = "router.json5"
 DICTIONARY_FILE = "passwords.txt"
 KEY_FILE = "run.key"
 
-# Message kinds of Zenoh's access control, by what a process does.
+# Message kinds of Zenoh's access control, by what a process does: what it sends in
+# (ingress) and what the router sends it (egress).
 _PUBLISH = ["put"]
 _SUBSCRIBE_IN, _SUBSCRIBE_OUT = ["declare_subscriber"], ["put"]
 _QUERY_IN, _QUERY_OUT = ["query"], ["reply"]
+# A publisher must be told of the subscribers — whose key expressions can be wildcards over
+# every robot, e.g. the plant's robot/*/cmd — or its puts never leave it (checked here);
+# a querier likewise of the queryables. Declarations carry no data: every user may see
+# those of the run.
+_DISCOVER = ["declare_subscriber", "declare_queryable"]
 _SERVE_IN, _SERVE_OUT = ["declare_queryable", "reply"], ["query"]
 _TOKEN = ["liveliness_token"]
 _WATCH_IN, _WATCH_OUT = (
@@ -176,6 +182,8 @@ def access_rules(keys: Keys, scenario: Scenario) -> dict[str, list[dict[str, Any
         _rule("orchestrator-token", _TOKEN, "ingress", [keys.alive("orchestrator")]),
         *_both("orchestrator-liveliness", _WATCH_IN, _WATCH_OUT, [f"{p}/alive/**"]),
     ]
+    for user, own in rules.items():
+        own.append(_rule(f"{user}-discover", _DISCOVER, "egress", [f"{p}/**"]))
     return rules
 
 
