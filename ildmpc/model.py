@@ -97,6 +97,34 @@ def vertex_models(robot: RobotSpec, dt: float, bound: float) -> list[LinearModel
     ]
 
 
+@dataclass(frozen=True)
+class Prediction:
+    """The condensed prediction of a LinearModel over N samples:
+    [X(1); …; X(N)] = F X(0) + G [U(0); …; U(N−1)] + E [e(0); …; e(N−1)] (e: additive
+    offsets), and ρ(t) = ρ(0) + t·rate + (L U)_t. F (3N, 3), G (3N, 2N), E (3N, 3N), L (N, 2N)."""
+
+    F: FloatArray
+    G: FloatArray
+    E: FloatArray
+    L: FloatArray
+
+    @classmethod
+    def build(cls, model: LinearModel, n_h: int) -> Prediction:
+        powers = [np.eye(3)]
+        for _ in range(n_h):
+            powers.append(model.A @ powers[-1])
+        f = np.vstack(powers[1:])
+        g = np.zeros((3 * n_h, 2 * n_h))
+        e = np.zeros((3 * n_h, 3 * n_h))
+        lc = np.zeros((n_h, 2 * n_h))
+        for t in range(n_h):  # block row t is X(t+1)
+            for s in range(t + 1):  # U(s) and e(s) reach X(t+1) through A^{t−s}
+                g[3 * t : 3 * t + 3, 2 * s : 2 * s + 2] = powers[t - s] @ model.B
+                e[3 * t : 3 * t + 3, 3 * s : 3 * s + 3] = powers[t - s]
+                lc[t, 2 * s : 2 * s + 2] = model.C
+        return cls(F=f, G=g, E=e, L=lc)
+
+
 class Plant:
     """The true fleet: every robot's uncertain dynamics and repetitive disturbance.
 

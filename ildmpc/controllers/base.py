@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ildmpc.model import INPUT_DIM, LinearModel
+from ildmpc.model import INPUT_DIM, LinearModel, Prediction
 from ildmpc.plans import NeighbourPlan
 from ildmpc.scenario import Scenario
 
@@ -26,7 +26,6 @@ FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 SOLVED = "solved"
-_ZERO_STATE = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -85,6 +84,7 @@ class RobotController(ABC):
         self.listens_to = tuple(sorted({j for j, _ in self.coupling}))
         self.u_max = scenario.u_max
         self._problems: dict[int, Any] = {}
+        self._predictions: dict[int, Prediction] = {}
         self._last_plan: FloatArray | None = None
         self._warned: set[str] = set()
 
@@ -154,19 +154,26 @@ class RobotController(ABC):
     def _rollout(
         self, k: int, x: FloatArray, rho: float, u_plan: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Predicted states and path parameters along u_plan, with the controller's model."""
+        """Predicted states and path parameters along u_plan, with the controller's model
+        (condensed: one product, not a loop of N model steps)."""
         n_h = len(u_plan)
+        pred = self._predictions.get(n_h)
+        if pred is None:
+            pred = self._predictions[n_h] = Prediction.build(self.model, n_h)
+        u = u_plan.ravel()
         xs = np.empty((n_h + 1, 3))
+        xs[0] = x
+        xs[1:] = (pred.F @ x + pred.G @ u + pred.E @ self.prediction_offsets(k, n_h)).reshape(
+            n_h, 3
+        )
         rhos = np.empty(n_h + 1)
-        xs[0], rhos[0] = x, rho
-        for t in range(n_h):
-            xs[t + 1], rhos[t + 1] = self.model.step(xs[t], float(rhos[t]), u_plan[t])
-            xs[t + 1] += self.prediction_offset(k + t)
+        rhos[0] = rho
+        rhos[1:] = rho + pred.L @ u + np.arange(1, n_h + 1) * self.model.rho_rate
         return xs, rhos
 
-    def prediction_offset(self, s: int) -> FloatArray:
-        """A learned additive term of the prediction model at sample s (none by default)."""
-        return _ZERO_STATE
+    def prediction_offsets(self, k: int, n_h: int) -> FloatArray:
+        """Learned additive terms of the prediction model for samples k … k+N−1, flat."""
+        return np.zeros(3 * n_h)
 
     # ------------------------------------------------------------------ helpers
 

@@ -11,15 +11,12 @@ more than one iteration, the few entries of P that couple inputs and weights).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from ildmpc.controllers.base import SOLVED
-from ildmpc.model import LinearModel
 
 FloatArray = NDArray[np.float64]
 
@@ -34,30 +31,8 @@ OSQP_SETTINGS = {
 }
 
 
-@dataclass(frozen=True)
-class Prediction:
-    """F (3N, 3), G (3N, 2N), E (3N, 3N) and L (N, 2N) of one model and horizon."""
-
-    F: FloatArray
-    G: FloatArray
-    E: FloatArray
-    L: FloatArray
-
-    @classmethod
-    def build(cls, model: LinearModel, n_h: int) -> Prediction:
-        powers = [np.eye(3)]
-        for _ in range(n_h):
-            powers.append(model.A @ powers[-1])
-        f = np.vstack(powers[1:])
-        g = np.zeros((3 * n_h, 2 * n_h))
-        e = np.zeros((3 * n_h, 3 * n_h))
-        lc = np.zeros((n_h, 2 * n_h))
-        for t in range(n_h):  # block row t is X(t+1)
-            for s in range(t + 1):  # U(s) and e(s) reach X(t+1) through A^{t−s}
-                g[3 * t : 3 * t + 3, 2 * s : 2 * s + 2] = powers[t - s] @ model.B
-                e[3 * t : 3 * t + 3, 3 * s : 3 * s + 3] = powers[t - s]
-                lc[t, 2 * s : 2 * s + 2] = model.C
-        return cls(F=f, G=g, E=e, L=lc)
+def tolerances(tolerance: float | None) -> dict[str, float]:
+    return {} if tolerance is None else {"eps_abs": tolerance, "eps_rel": tolerance}
 
 
 class DenseQP:
@@ -78,6 +53,7 @@ class DenseQP:
         upper: FloatArray,
         *,
         polish: bool = False,
+        tolerance: float | None = None,
     ) -> None:
         self.n = len(p)
         # OSQP's infinity, as the wrapper would substitute: the hot path bypasses it.
@@ -93,7 +69,7 @@ class DenseQP:
             a,
             self.lower,
             self.upper,
-            **{**OSQP_SETTINGS, "polishing": polish},
+            **{**OSQP_SETTINGS, "polishing": polish, **tolerances(tolerance)},
         )
         self._ext = self.solver._solver
 
@@ -105,11 +81,15 @@ class DenseQP:
         upper: FloatArray | None = None,
         a_values: FloatArray | None = None,
         a_index: NDArray[np.int64] | None = None,
+        start: FloatArray | None = None,
     ) -> tuple[FloatArray, str]:
-        """Solve with a new q (and, if given, new bounds and matrix entries of A)."""
+        """Solve with a new q (and, if given, new bounds and matrix entries of A), from
+        the primal point `start` if given (the duals stay those of the last solve)."""
         self._ext.update_data_vec(q=q, l=lower, u=upper)
         if a_values is not None:
             self._ext.update_data_mat(P_x=None, P_i=None, A_x=a_values, A_i=a_index)
+        if start is not None:
+            self._ext.warm_start(start, None)
         self._ext.solve()
         status = str(self._ext.info.status)
         if status.startswith(SOLVED):  # "solved inaccurate" is still a usable point

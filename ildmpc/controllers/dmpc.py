@@ -12,8 +12,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
-from ildmpc.controllers.condensed import DenseQP, Prediction
-from ildmpc.model import LinearModel
+from ildmpc.controllers.condensed import DenseQP
+from ildmpc.model import LinearModel, Prediction
 from ildmpc.scenario import Scenario
 
 

@@ -30,9 +30,9 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
-from ildmpc.controllers.condensed import DenseQP, Prediction
+from ildmpc.controllers.condensed import DenseQP
 from ildmpc.memory import StoredIteration
-from ildmpc.model import LinearModel
+from ildmpc.model import LinearModel, Prediction
 from ildmpc.plans import NeighbourPlan
 from ildmpc.scenario import Scenario
 
@@ -67,8 +67,8 @@ class ILDMPCController(RobotController):
         self.spread = points - points[0]  # Y_l − Y_0, zero for l = 0
         self.terminal_costs = np.stack([s.cost_to_go for s in self.safe_set])
 
-    def prediction_offset(self, s: int) -> FloatArray:
-        return self.offsets[s]
+    def prediction_offsets(self, k: int, n_h: int) -> FloatArray:
+        return self.offsets[k : k + n_h].ravel()
 
     def initial_plan(self) -> NeighbourPlan:
         """Before its first plan, this robot is known to start out on the best iteration."""
@@ -141,13 +141,16 @@ class ILDMPCController(RobotController):
         affine[n_u : n_u + 3, 3 : 3 + n_e] = pred.E[3 * (n_h - 1) :]
         affine[n_u + 3, -1] = 1.0
         return _Horizon(
-            qp=DenseQP(p, a, lower, upper),
+            # Tighter than DMPC's: the stiff terminal weight turns residuals into input error.
+            qp=DenseQP(p, a, lower, upper, tolerance=1e-7),
             p=p,
             gt=gt,
             affine=affine,
             rho_steps=np.arange(1, n_h + 1) * self.model.rho_rate,
             first=first,
             delta_idx=delta_idx,
+            q=np.zeros(n_z),
+            cand=np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)]),
         )
 
     def _solve(
@@ -160,51 +163,54 @@ class ILDMPCController(RobotController):
         targets: FloatArray,
     ) -> RawSolution:
         h = problem
-        n_u, n_l, n_j = 2 * n_h, len(self.safe_set), self.n_coupling
+        n_u, n_l = 2 * n_h, len(self.safe_set)
         end = k + n_h
         free_rho = rho + h.rho_steps
         v = np.concatenate(
-            (x, self.offsets[k:end].ravel(), n_j * free_rho[:-1] - targets[1:n_h], free_rho[-1:])
+            (
+                x,
+                self.offsets[k:end].ravel(),
+                self.n_coupling * free_rho[:-1] - targets[1:n_h],
+                free_rho[-1:],
+            )
         )
         w = h.affine @ v
-        q = np.zeros(n_u + n_l + TERMINAL)
+        q, cand = h.q, h.cand
         q[:n_u] = w[:n_u]
         q[n_u : n_u + n_l] = self.terminal_costs[:, end]
         # The input-free prediction's end, relative to the best stored terminal point.
         ct = w[n_u:] - self.best_point[end]
-        h.qp.lower[h.first :] = -ct
-        h.qp.upper[h.first :] = -ct
-        delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
+        h.qp.lower[h.first :] = h.qp.upper[h.first :] = -ct
+        # Learning MPC's candidate as a point of this QP (μ = best iteration, s its slack):
+        # the solver starts from it, and its proposal is priced against it below.
+        cand[:n_u] = self.candidate(k, n_h).ravel()
+        cand[n_u + n_l :] = h.gt @ cand[:n_u] + ct
         if n_l > 1:
+            delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
             z, status = h.qp.solve(
                 q,
                 lower=h.qp.lower,
                 upper=h.qp.upper,
                 a_values=delta.ravel(),
                 a_index=h.delta_idx,
+                start=cand,
             )
         else:  # a one-iteration safe set: Δ = 0 for ever, only vectors change
-            z, status = h.qp.solve(q, lower=h.qp.lower, upper=h.qp.upper)
+            z, status = h.qp.solve(q, lower=h.qp.lower, upper=h.qp.upper, start=cand)
         if not status.startswith(SOLVED):
             return RawSolution(np.zeros((n_h, 2)), status)
         # Cooperative step: move only part of the way from the candidate to the proposal.
         # Every coupling term involves two robots; with steps w_i + w_j ≤ 1 the fleet's
         # cost of the combined plans cannot exceed that of the candidates (convexity), and a
         # proposal that is no better than the candidate (solver tolerance) is not taken.
-        cand = np.zeros_like(z)
-        cand[:n_u] = self.candidate(k, n_h).ravel()
-        cand[n_u] = 1.0
-        cand[n_u + n_l :] = h.gt @ cand[:n_u] + ct
-        if _cost(h.p, q, z) > _cost(h.p, q, cand):
-            z = cand
-        z = cand + self.step * (z - cand)
-        u = z[:n_u]
-        slack = h.gt @ u + delta @ z[n_u : n_u + n_l] + ct
-        return RawSolution(u.reshape(n_h, 2), status, float(np.max(np.abs(slack))))
-
-
-def _cost(p: FloatArray, q: FloatArray, z: FloatArray) -> float:
-    return float(0.5 * z @ p @ z + q @ z)
+        d = z - cand
+        if d @ (h.p @ (cand + 0.5 * d) + q) > 0.0:  # J(z) − J(candidate)
+            d[:] = 0.0
+        z = cand + self.step * d
+        # z satisfies the terminal rows (both points do, and they are linear), so its
+        # slack entries are the terminal residual.
+        residual = float(np.max(np.abs(z[n_u + n_l :])))
+        return RawSolution(z[:n_u].reshape(n_h, 2), status, residual)
 
 
 @dataclass(frozen=True)
@@ -218,3 +224,5 @@ class _Horizon:
     rho_steps: FloatArray  # t · rate, t = 1 … N
     first: int  # first terminal row
     delta_idx: NDArray[np.int64]
+    q: FloatArray  # the linear cost, refilled every sample
+    cand: FloatArray  # the candidate point, refilled every sample (μ fixed at the best)

@@ -16,9 +16,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution
-from ildmpc.controllers.condensed import Prediction
 from ildmpc.controllers.dmpc import TraditionalCostController
-from ildmpc.model import LinearModel, vertex_models
+from ildmpc.model import LinearModel, Prediction, vertex_models
 from ildmpc.scenario import Scenario
 
 
