@@ -1,18 +1,29 @@
-"""ILDMPC, the paper's eq. (10), with the closed-loop constraint made a convex safe set.
+"""ILDMPC, the paper's eq. (10), with the closed-loop constraint made a convex safe set and a
+cooperative step that keeps Theorem 2 true in a fleet.
 
-At iteration q, sample k, horizon N:
+At iteration q, sample k, horizon N, robot i proposes
 
-    min  Σ_{t=k+1}^{k+N−1} Ψ_i(X(t|k), ρ(t|k)) + Σ_l μ_l Q_i^l(k+N) + W ‖s‖² + ε ‖U‖²
+    min  Σ_{t=k+1}^{k+N−1} [‖X(t|k)‖² + Σ_c (ρ(t|k) − target_c(t))²]
+           + Σ_l μ_l Q_i^l(k+N) + W ‖s‖² + ε (‖U‖² + ‖μ‖²)
     s.t. X(t+1|k) = Â X(t|k) + B̂ U(t|k) + e(t)          (identified model + learned error)
          ρ(t+1|k) = ρ(t|k) + C U(t|k) + D [v^r, ω^r]ᵀ    (eq. (9))
          X(k|k) = X(k), ρ(k|k) = ρ(k), |U| ≤ u_max
          [X(k+N|k); ρ(k+N|k)] − Σ_l μ_l [X^l(k+N); ρ^l(k+N)] = s,   μ ≥ 0, Σ_l μ_l = 1
 
-where l runs over the safe set (the stored iterations of lowest fleet Φ, best first) and Q_i^l
-is their cost-to-go. With one stored iteration this is the paper's closed-loop constraint
-X(k+N|k) = X^{q−1}(k+N), ρ(k+N|k) = ρ^{q−1}(k+N), held by a stiff penalty on the slack s so
-that every solve has a solution. With an exact model the slack is of the order of 1/W and,
-as in Learning MPC, the closed-loop cost cannot exceed the safe set's (Theorem 2).
+The coupling terms c are robot i's own, target ρ_j + ρ_ij^r for j ∈ N_i (the paper's Ψ_i),
+and those its path parameter causes in the costs of the robots that use it, target
+ρ_j − ρ_ji^r for every j with a_ji = 1: the part of the fleet's cost that i's decision moves.
+l runs over the safe set (the stored iterations of lowest fleet Φ, best first) and Q_i^l is
+their cost-to-go. With one stored iteration this is the paper's closed-loop constraint
+X(k+N|k) = X^{q−1}(k+N), ρ(k+N|k) = ρ^{q−1}(k+N), held by a stiff penalty W on the slack s
+so that every solve has a solution.
+
+The robot then applies neither the proposal nor Learning MPC's candidate (its last plan
+shifted, closed with the best iteration's stored input) but the point halfway between:
+every coupling term involves two robots, so with steps w_i + w_j ≤ 1 convexity bounds the
+fleet's cost of the combined plans by that of the candidates, and with an exact model the
+fleet's Φ cannot exceed the best stored iteration's (Theorem 2). A proposal that is not
+cheaper than the candidate (solver tolerance) is not taken at all.
 
 The states are eliminated (condensed form), z = [U, μ, s]; the terminal condition stays an
 equality row, where OSQP handles it well (as a stiff term of P it slows ADMM down badly).
