@@ -125,3 +125,31 @@ def test_dense_qp_fast_path_agrees_with_the_osqp_wrapper() -> None:
         reference = qp.solver.solve(raise_error=False)
         np.testing.assert_allclose(z, reference.x, atol=1e-4)
         assert np.all(z >= qp.lower[:6] - 1e-5) and abs(z.sum() - 1.0) < 1e-5
+
+
+def test_rmpc_sparse_and_condensed_forms_agree() -> None:
+    import ildmpc.controllers.rmpc as rmpc
+
+    s = replace(load_scenario("lane-change"), horizon=rmpc.SPARSE_FROM + 5)
+    x = np.array([0.1, -0.2, 0.05])
+    plans = {}
+    for form, threshold in (("condensed", 10**6), ("sparse", 1)):
+        original = rmpc.SPARSE_FROM
+        rmpc.SPARSE_FROM = threshold
+        try:
+            ctrl = RMPCController(s, 0, nominal_model(s.robots[0], s.dt), input_weight=0.5)
+            preds = {
+                j: predict(
+                    NeighbourPlan.initial(s.robots[j].rho0, s.robots[j].rho_rate),
+                    3,
+                    ctrl.horizon(3),
+                )
+                for j in ctrl.listens_to
+            }
+            result = ctrl.solve(3, x, s.robots[0].rho0, preds)
+        finally:
+            rmpc.SPARSE_FROM = original
+        assert result.success
+        assert ctrl.last_vertex_costs.max() == pytest.approx(ctrl.last_gamma, rel=1e-4)
+        plans[form] = result.u_plan
+    np.testing.assert_allclose(plans["sparse"], plans["condensed"], atol=1e-3)
