@@ -144,7 +144,7 @@ class Restart:
     """One agent restart, for the summary and the log."""
 
     robot: int  # 0-based
-    q: int | None  # the iteration under way (None: between iterations)
+    q: int | None  # the iteration under way, or about to start (None: at start-up)
     k: int | None  # the newest sample the orchestrator had seen
     cause: str
     detected_s: float  # monotonic time the death was seen
@@ -249,6 +249,7 @@ class Fleet:
         self._phase = "start-up"
         self._sample_ms: list[float] = []
         self._running: tuple[IterationSpec, _Collector] | None = None
+        self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
         self._faults = list(config.faults)
         self._fault_at: dict[int, float] = {}  # robot → when a fault was sent to its agent
@@ -277,6 +278,7 @@ class Fleet:
             self._wait_until_up("start-up")
             schedule = Schedule(self.scenario, cfg.controller, cfg.iterations)
             while (spec := schedule.next(result.iterations)) is not None:
+                self._upcoming = spec.q
                 self._wait_until_up(f"before iteration {spec.q}")
                 it = self._run_iteration(spec)
                 self.store.save_iteration(it)
@@ -468,7 +470,7 @@ class Fleet:
             # Its exit status, if it has one, says more than the token's loss (a process
             # that exited lost its token a few ms before the kernel reaped it).
             with suppress(subprocess.TimeoutExpired):
-                code = child.proc.wait(timeout=1.0 if child.robot is None else 0.2)
+                code = child.proc.wait(timeout=1.0 if child.robot is None else 0.05)
                 child.returncode = code
                 self._died(child, _how(code))
                 return
@@ -503,10 +505,9 @@ class Fleet:
                 f"{cfg.max_restarts}"
             )
             raise FleetFailure(f"{child.name} {how} during {where}; {limit}")
-        q = None if self._running is None else self._running[0].q
-        restart = Restart(
-            child.robot, q, self._sample if q is not None else None, how, detected, killed
-        )
+        running = self._running is not None
+        q = self._running[0].q if self._running is not None else self._upcoming
+        restart = Restart(child.robot, q, self._sample if running else None, how, detected, killed)
         fault_at = self._fault_at.pop(child.robot, None)
         if fault_at is not None:
             restart.since_fault_s = detected - fault_at
