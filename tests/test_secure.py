@@ -1,0 +1,460 @@
+"""Intruders, as real processes and sessions over real Zenoh on loopback.
+
+On an open router, a rogue client that publishes garbage, NaN, oversized, misaddressed,
+forged (no tag, a wrong tag, another key's tag) and replayed messages on every key of a
+run, answers the memory and join queries with forgeries, sends forged join queries and
+holds a liveliness token of an agent, changes nothing: Φ equals the clean run's. Under
+`--secure` (user/password and access control) a client with robot 2's credentials cannot
+publish on robot 3's keys (its puts never arrive) and a client without credentials, or with
+a wrong password, cannot connect."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import queue
+import stat
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from netutil import (
+    PATIENT,
+    REPO,
+    group_members,
+    kill_group,
+    launch_argv,
+    relative_difference,
+    short_scenario,
+    summary,
+)
+
+from ildmpc import wire
+from ildmpc.iteration import IterationSpec
+from ildmpc.memory import LEARNING, StoredIteration
+from ildmpc.scenario import load_scenario
+from ildmpc.simulate import simulate
+from orchestrator.secure import robot_user, write_deployment
+from orchestrator.zenoh_util import free_endpoint, zenoh_config
+
+TIMEOUT = 240  # seconds: bounds a broken run; never asserted
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+@contextlib.contextmanager
+def launched(argv: list[str], log: Path) -> Iterator[subprocess.Popen]:
+    """`launch` in its own process group, killed with the group when the block ends."""
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            argv,
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            yield proc
+        finally:
+            kill_group(proc.pid)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.communicate(timeout=10)
+
+
+def line_starting(proc: subprocess.Popen, prefix: str) -> str:
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.startswith(prefix):
+            return line.strip()
+    raise AssertionError(f"launch ended before printing {prefix!r}: {proc.wait()}")
+
+
+def assert_reproduces_simulate(out: Path, samples: int, iterations: int) -> dict:
+    expected = simulate(short_scenario("lane-change", samples), "ildmpc", iterations)
+    s = summary(out)
+    got = [it["phi"] for it in s["iterations"]]
+    assert len(got) == len(expected.iterations)
+    for q, (a, b) in enumerate(zip(got, [it.phi for it in expected.iterations], strict=True)):
+        assert relative_difference(a, b) <= 1e-9, f"iteration {q}: launch Φ {a!r}, clean {b!r}"
+    assert s["restarts"] == []
+    assert all(it["messages_lost"] == 0 for it in s["iterations"])
+    return s
+
+
+def client(endpoint: str, base: Path | None = None) -> zenoh.Session:
+    return zenoh.open(zenoh_config(mode="client", connect=endpoint, base=base))
+
+
+# --------------------------------------------------------------------------- the rogue
+
+
+class Rogue:
+    """A client of an open router, without the run key, that attacks every key of a run."""
+
+    OTHER = wire.Auth(bytes(range(7, 39)), "rogue")  # a key that is not the run's
+
+    def __init__(self, session: zenoh.Session, run_id: str, n: int, samples: int) -> None:
+        self.s, self.n = session, n
+        self.keys = wire.Keys(run_id)
+        self.other = wire.Auth(bytes(range(7, 39)), run_id)  # another key, the same run
+        self.limits = wire.Limits(n, samples, 10, 2.0)
+        self.captured: dict[str, bytes] = {}  # key → the newest authentic message on it
+        self.lock = threading.Lock()
+        self.sent = 0
+        self.join_answers = 0  # join queries of ours that got an answer (none may)
+        self.entities: list = []
+        keys = self.keys
+        for expr in (
+            f"{keys.prefix}/robot/*/*",
+            f"{keys.prefix}/radio/**",
+            keys.control,
+        ):
+            self.entities.append(self.s.declare_subscriber(expr, self._capture))
+        # Forged answers to every memory and join query of the run.
+        for expr in (f"{keys.prefix}/memory/*/*", f"{keys.prefix}/join/*"):
+            self.entities.append(self.s.declare_queryable(expr, self._answer))
+        self.token: zenoh.LivelinessToken | None = None
+
+    def _capture(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.captured[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def _answer(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        stored = StoredIteration(
+            q=0,
+            x=np.zeros((self.limits.samples + 1, 3)),
+            rho=np.zeros(self.limits.samples + 1),
+            u=np.zeros((self.limits.samples, 2)),
+            cost_to_go=np.zeros(self.limits.samples + 1),
+            phi=0.0,
+            fleet_phi=0.0,
+        )
+        try:
+            if "/memory/" in key:
+                robot, q = self.keys.memory_of(key, self.n)
+                stored = dataclasses.replace(stored, q=q)
+                query.reply(key, wire.encode_memory(stored, robot=robot, auth=self.other))
+                query.reply(key, wire.encode_memory(stored, robot=robot))  # untagged
+            else:
+                robot = self.keys.robot_of(key, self.n)
+                spec = IterationSpec(9, LEARNING, "ildmpc")
+                query.reply(key, wire.encode_join(robot, b"x" * 16, q=9, spec=spec))
+                query.reply(key, b"\xc1 not a join reply")
+        except Exception:  # a rogue does not care; the fleet must not either
+            pass
+        finally:
+            query.drop()
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.s.put(key, payload, congestion_control=BLOCK)
+        self.sent += 1
+
+    def attack(self, q: int, k: int) -> None:
+        """One round on every key of the run, aimed at the sample after k."""
+        keys, n, nxt = self.keys, self.n, k + 1
+        x, u, plan = np.zeros(3), np.zeros(2), np.full(11, 20.0)
+        nan3 = np.array([math.nan, 0.0, 0.0])
+        oversized = msgpack.packb({"v": 1, "type": "state", "pad": b"\0" * (1 << 20)})
+        start = IterationSpec(q + 1, LEARNING, "ildmpc")
+        for i in range(n):
+            j = (i + 1) % n
+            per_key: dict[str, list[bytes]] = {
+                keys.state(i): [
+                    wire.encode_state(i, q, nxt, x, 15.0, u),  # no tag
+                    wire.encode_state(i, q, nxt, x, 15.0, u, auth=self.other),  # wrong key
+                    wire.encode_state(i, q, nxt, nan3, 15.0, u),  # NaN
+                    wire.encode_state(j, q, nxt, x, 15.0, u, auth=self.other),
+                ],
+                keys.cmd(i): [
+                    wire.encode_cmd(i, q, nxt, u, solve_ms=0, residual=0, status="solved"),
+                    wire.encode_cmd(
+                        i, q, nxt, u, solve_ms=0, residual=0, status="solved", auth=self.other
+                    ),
+                    wire.encode_cmd(j, q, nxt, u, solve_ms=0, residual=0, status="solved"),
+                    wire.encode_cmd(
+                        i, q, nxt, np.array([math.nan, 1.0]), solve_ms=0, residual=0, status="x"
+                    ),
+                ],
+                keys.plan(i): [
+                    wire.encode_plan(i, q, nxt, plan, x),
+                    wire.encode_plan(i, q, nxt, plan, x, auth=self.other),
+                    wire.encode_plan(i, q, nxt, np.full(11, math.nan), x),
+                    wire.encode_plan(j, q, nxt, plan, x, auth=self.other),  # misaddressed
+                ],
+                keys.radio_state(i): [wire.encode_state(i, q, nxt, x, 15.0, u, auth=self.other)],
+                keys.tick(i): [
+                    wire.encode_tick(i, q, nxt, state=nxt, plans={}),
+                    wire.encode_tick(i, q, nxt, state=nxt, plans={}, auth=self.other),
+                ],
+                keys.radio(i, j): [
+                    wire.encode_plan(j, q, nxt, plan, x),
+                    wire.encode_plan(j, q, nxt, plan, x, auth=self.other),
+                ],
+            }
+            for key, payloads in per_key.items():
+                forged = payloads[0]
+                for payload in (
+                    *payloads,
+                    b"\xc1 garbage",
+                    b"",
+                    forged + b"\0" * 6 + bytes(16),  # a tag-shaped tail of zeros
+                    forged[:-1],
+                ):
+                    self.put(key, payload)
+        spec = IterationSpec(q + 1, LEARNING, "ildmpc")
+        for payload in (
+            wire.encode_control(q + 1, wire.START, spec=spec),
+            wire.encode_control(q + 1, wire.START, spec=start, auth=self.other),
+            wire.encode_control(0, wire.STOP, reason="rogue"),
+            wire.encode_control(0, wire.ABORT, reason="rogue", auth=self.other),
+            b"\x81\xa1v\x01",
+        ):
+            self.put(keys.control, payload)
+        for key in (keys.state(0), keys.cmd(1), keys.plan(2), keys.control):
+            self.put(key, oversized)
+        # Authentic messages replayed: on their own key (stale) and on another robot's
+        # (a tag is bound to the key it was made for).
+        with self.lock:
+            captured = dict(self.captured)
+        for key, payload in captured.items():
+            self.put(key, payload)
+            for kind in ("state", "cmd", "plan"):
+                if key.endswith(f"/robot/1/{kind}"):
+                    self.put(key.replace("/robot/1/", "/robot/2/"), payload)
+        # Forged join queries: the orchestrator refuses every one.
+        for i in range(n):
+            for hello in (wire.encode_hello(i, b"r" * 16), b"junk"):
+                replies = self.s.get(
+                    keys.join(i),
+                    payload=hello,
+                    timeout=1.0,
+                    target=zenoh.QueryTarget.ALL,
+                    allowed_destination=zenoh.Locality.REMOTE,
+                )
+                self.join_answers += sum(r.ok is not None for r in replies)
+        # A liveliness token of agent 3 that comes and goes: the fleet must not care.
+        if self.token is None:
+            self.token = self.s.liveliness().declare_token(keys.alive("agent", 2))
+        else:
+            self.token.undeclare()
+            self.token = None
+
+    def close(self) -> None:
+        if self.token is not None:
+            self.token.undeclare()
+        for entity in self.entities:
+            entity.undeclare()
+
+
+def test_a_rogue_on_an_open_router_changes_nothing(tmp_path: Path) -> None:
+    samples, iterations, run_id = 30, 1, "rogue"
+    endpoint = free_endpoint()
+    out = tmp_path / "run"
+    argv = launch_argv(
+        out,
+        "--samples",
+        str(samples),
+        "--iterations",
+        str(iterations),
+        "--relay",  # the radio keys carry the plans and states: attack them too
+        *PATIENT,
+        endpoint=endpoint,
+        run_id=run_id,
+    )
+    with launched(argv, tmp_path / "stderr") as proc:
+        assert line_starting(proc, "router: ").startswith(f"router: {endpoint}")
+        limits = wire.Limits(5, samples, 10, 2.0)
+        states: queue.Queue[bytes] = queue.Queue()
+        with client(endpoint) as session:
+            rogue = Rogue(session, run_id, 5, samples)
+            watch = session.declare_subscriber(
+                wire.Keys(run_id).state(0), lambda s: states.put(s.payload.to_bytes())
+            )
+            attacked: set[int] = set()
+            deadline = time.monotonic() + TIMEOUT
+            while len(attacked) < 3 and time.monotonic() < deadline:  # every iteration
+                try:
+                    payload = states.get(timeout=1.0)
+                except queue.Empty:
+                    continue
+                try:
+                    msg = wire.decode_state(payload, 0, limits)  # not checking tags: ours too
+                except wire.Rejected:
+                    continue
+                if msg.k >= 3 and msg.q not in attacked and len(payload) < 1000:
+                    rogue.attack(msg.q, msg.k)
+                    attacked.add(msg.q)
+            watch.undeclare()
+            rogue.close()
+        assert attacked == {0, 1, 2}
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+        assert proc.returncode == 0, stderr
+        assert group_members(proc.pid) == []
+    s = assert_reproduces_simulate(out, samples, iterations)
+    assert rogue.sent > 3 * 5 * 6 * 5 and rogue.join_answers == 0
+    assert s["messages_rejected"]["orchestrator"] >= 3 * 5 * 2 * 5
+    assert s["messages_rejected"]["fleet"] >= 3 * 5 * 4 * 5
+
+
+# --------------------------------------------------------------------------- the ACL
+
+
+def test_the_access_control_lets_each_user_do_only_its_own_part(tmp_path: Path) -> None:
+    """A router with the generated config, and clients with each user's credentials."""
+    scenario = load_scenario("lane-change")
+    keys = wire.Keys("lab")
+    deployment = write_deployment(tmp_path / "deploy", keys, scenario, key=wire.new_key())
+    for path in [deployment.router, deployment.key_file, *deployment.clients.values()]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(deployment.directory.stat().st_mode) == 0o700
+    endpoint = free_endpoint()
+    got: queue.Queue[tuple[str, str]] = queue.Queue()
+
+    def to(who: str):
+        return lambda sample: got.put((who, str(sample.key_expr)))
+
+    def seen() -> set[tuple[str, str]]:
+        time.sleep(0.5)  # long enough for whatever was going to arrive on loopback
+        found = set()
+        while not got.empty():
+            found.add(got.get())
+        return found
+
+    router_conf = zenoh_config(mode="router", listen=endpoint, base=deployment.router)
+    with zenoh.open(router_conf) as router:
+        queryable = router.declare_queryable(
+            f"{keys.prefix}/memory/*/*",
+            lambda query: (query.reply(query.key_expr, b"memory"), query.drop()),
+        )
+        for base in (None, deployment.clients["watch"].with_name("nobody.json5")):
+            if base is not None:  # a wrong password
+                text = deployment.clients["robot2"].read_text()
+                cred = json.loads(text.split("\n", 1)[1])["transport"]["auth"]["usrpwd"]
+                base.write_text(
+                    text.replace(cred["password"], "not-the-password"), encoding="utf-8"
+                )
+            with pytest.raises(zenoh.ZError):
+                client(endpoint, base)
+        sessions = {
+            user: client(endpoint, deployment.clients[user])
+            for user in ("plant", "watch", robot_user(1), robot_user(2))
+        }
+        plant, watch, r2, r3 = sessions.values()
+        try:
+            entities = [
+                plant.declare_subscriber(keys.robots(wire.CMD), to("plant")),
+                plant.declare_subscriber(keys.robots(wire.PLAN), to("plant")),
+                watch.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", to("watch")),
+                watch.declare_subscriber(keys.robots(wire.STATE), to("watch")),
+                r2.declare_subscriber(keys.state(1), to("robot2")),
+                r2.declare_subscriber(keys.state(2), to("robot2")),  # not its own: denied
+                r2.declare_subscriber(keys.plan(0), to("robot2")),  # a robot it listens to
+                r2.declare_subscriber(keys.plan(3), to("robot2")),  # one it does not
+            ]
+            time.sleep(0.5)
+            assert seen() == set()
+            # Robot 2 publishes its own keys; nothing of robot 3's, nor the plant's.
+            for key in (keys.cmd(1), keys.plan(1), keys.cmd(2), keys.plan(2), keys.state(2)):
+                r2.put(key, b"x", congestion_control=BLOCK)
+            r2.put(keys.control, b"x", congestion_control=BLOCK)
+            assert seen() == {
+                ("plant", keys.cmd(1)),
+                ("plant", keys.plan(1)),
+                # A session's own subscribers get its puts without the router; the watch,
+                # on robot/*/state, did not get this one: the router dropped it.
+                ("robot2", keys.state(2)),
+            }
+            # The plant publishes states: robot 2 receives its own only; watch every one.
+            for i in (1, 2):
+                plant.put(keys.state(i), b"x", congestion_control=BLOCK)
+            r3.put(keys.plan(0), b"x", congestion_control=BLOCK)  # robot 1's: robot 3 may not
+            assert seen() == {
+                ("robot2", keys.state(1)),
+                ("watch", keys.state(1)),
+                ("watch", keys.state(2)),
+            }
+            # Watch publishes nothing.
+            watch.put(keys.cmd(1), b"x", congestion_control=BLOCK)
+            assert seen() == set()
+            # Robot 2's liveliness token is seen; the one it claims for robot 3 is not.
+            tokens = [
+                r2.liveliness().declare_token(keys.alive("agent", 1)),
+                r2.liveliness().declare_token(keys.alive("agent", 2)),
+            ]
+            assert seen() == {("watch", keys.alive("agent", 1))}
+            # Robot 2 reads its own memory only.
+            own = [r.ok for r in r2.get(keys.memory(1, 0), timeout=1.0) if r.ok is not None]
+            other = [r.ok for r in r2.get(keys.memory(2, 0), timeout=1.0) if r.ok is not None]
+            assert [s.payload.to_bytes() for s in own] == [b"memory"] and other == []
+            for token in tokens:
+                token.undeclare()
+            for entity in entities:
+                entity.undeclare()
+            queryable.undeclare()
+        finally:
+            for session in sessions.values():
+                session.close()
+
+
+def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
+    tmp_path: Path,
+) -> None:
+    samples, iterations = 30, 1
+    out = tmp_path / "run"
+    argv = launch_argv(
+        out, "--samples", str(samples), "--iterations", str(iterations), "--secure", *PATIENT
+    )
+    with launched(argv, tmp_path / "stderr") as proc:
+        secure_dir = Path(line_starting(proc, "secure: ").rsplit(" in ", 1)[1])
+        endpoint = line_starting(proc, "router: ").split()[1]
+        assert secure_dir.parent == out / "secure"
+        assert stat.S_IMODE(secure_dir.stat().st_mode) == 0o700
+        for path in secure_dir.iterdir():
+            assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+        with pytest.raises(zenoh.ZError):
+            client(endpoint)  # no credentials: no session
+        arrived: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        with (
+            client(endpoint, secure_dir / "plant.json5") as witness,
+            client(endpoint, secure_dir / "robot2.json5") as robot2,
+        ):
+            keys = wire.Keys("t")
+            subs = [
+                witness.declare_subscriber(
+                    expr, lambda s: arrived.put((str(s.key_expr), s.payload.to_bytes()))
+                )
+                for expr in (keys.robots(wire.CMD), keys.robots(wire.PLAN))
+            ]
+            time.sleep(0.5)
+            for n in range(20):
+                robot2.put(keys.cmd(1), b"own %d" % n, congestion_control=BLOCK)
+                for key in (keys.cmd(2), keys.plan(2), keys.state(2), keys.control):
+                    robot2.put(key, b"robot 3's %d" % n, congestion_control=BLOCK)
+                time.sleep(0.02)
+            time.sleep(0.5)
+            for sub in subs:
+                sub.undeclare()
+        ours = []
+        while not arrived.empty():
+            key, payload = arrived.get()
+            if payload.startswith((b"own", b"robot 3's")):
+                ours.append((key, payload))
+        assert ours and all(key == keys.cmd(1) for key, _ in ours)  # robot 3's never came
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+        assert proc.returncode == 0, stderr
+        assert group_members(proc.pid) == []
+    s = assert_reproduces_simulate(out, samples, iterations)
+    # Robot 2's garbage on its own key reached the fleet (and was rejected there).
+    assert s["messages_rejected"]["orchestrator"] >= 1
