@@ -31,15 +31,19 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ildmpc.model import nominal_model
 from ildmpc.scenario import Scenario, ScenarioError
+
+if TYPE_CHECKING:
+    from ildmpc.simulate import RunResult
 
 FloatArray = NDArray[np.float64]
 
@@ -508,3 +512,138 @@ class OwnState:
         for t in range(self.k, k):
             x, rho = self.model.step(x, rho, self.inputs.get(t, np.zeros(2)))
         return x, rho
+
+
+# --------------------------------------------------------------------------- in process
+
+
+def simulate_radio(
+    scenario: Scenario,
+    controller: str,
+    iterations: int,
+    radio: RadioConfig,
+) -> RunResult:
+    """The whole run in one process, with the radio's information pattern of a lockstep
+    networked run (docs/protocol.md §6, plant/radio.py): what each robot knows at each
+    sample follows from the same seeded draws, so `launch` with this radio must give the
+    same Φ, and `RadioConfig()` (no impairment) gives exactly `simulate`'s.
+
+    A message sent in slot s with delay d arrives in slot s + d; at sample k robot i
+    uses, per source j, the newest plan of j that arrived by slot k − 1 (at first j's
+    initial plan, or its default if that too is lost), its own state of k if it arrived by
+    slot k (else its `OwnState` estimate), and the plant applies at step k each robot's
+    newest command that arrived by slot k (holding the last one otherwise).
+    """
+    from ildmpc.controllers import make_controller
+    from ildmpc.iteration import Schedule
+    from ildmpc.learning import RobotLearner
+    from ildmpc.memory import Iteration, RobotTrajectory
+    from ildmpc.model import Plant
+    from ildmpc.plans import NeighbourPlan, predict
+    from ildmpc.simulate import RunResult
+    from ildmpc.wire import plan_sources
+
+    n, samples, dt = scenario.n, scenario.samples, scenario.dt
+    sources = [plan_sources(scenario, i) for i in range(n)]
+    defaults = [NeighbourPlan.initial(r.rho0, r.rho_rate) for r in scenario.robots]
+    plant = Plant(scenario)
+    learners = [RobotLearner(scenario, i) for i in range(n)]
+    own = [OwnState(scenario, i) for i in range(n)]
+    result = RunResult(scenario, controller)
+    schedule = Schedule(scenario, controller, iterations)
+    start = time.perf_counter()
+    while (spec := schedule.next(result.iterations)) is not None:
+        q = spec.q
+        ctrls = [make_controller(scenario, i, spec, learners[i]) for i in range(n)]
+        plant.reset()
+        for c in ctrls:
+            c.reset()
+        trs = [RobotTrajectory.empty(samples) for _ in range(n)]
+
+        def due(
+            link: LinkKey,
+            sent: NDArray[np.int64],
+            q: int = q,
+            trs: list[RobotTrajectory] = trs,
+        ) -> NDArray[np.float64]:
+            """Each message's arrival slot on `link` (inf: lost), counted on its robot."""
+            model = radio.model(link)
+            count = samples + 1
+            if model.perfect:
+                return sent.astype(float)
+            draws = link_draws(model, radio.seed, link, q, count, dt)
+            kind, sender, receiver = link
+            tr = trs[sender if kind == COMMANDS else receiver]
+            lost = draws.lost[: len(sent)]
+            delay = draws.samples[: len(sent)]
+            setattr(tr, f"{kind}_lost", getattr(tr, f"{kind}_lost") + int(lost.sum()))
+            late = int(((delay > 0) & ~lost).sum())
+            setattr(tr, f"{kind}_late", getattr(tr, f"{kind}_late") + late)
+            return np.where(lost, np.inf, sent + delay)
+
+        # Arrival slots by message index: plans (0: initial, sent in slot −1; k + 1: made at
+        # k), states and commands (k: of sample k, sent in slot k).
+        slots = np.arange(samples + 1)
+        plan_due = {(j, i): due((PLANS, j, i), slots - 1) for i in range(n) for j in sources[i]}
+        state_due = [due((STATES, PLANT, i), slots[:samples]) for i in range(n)]
+        cmd_due = [due((COMMANDS, i, PLANT), slots[:samples]) for i in range(n)]
+
+        def newest(arrivals: NDArray[np.float64], slot: int) -> int:
+            arrived = np.flatnonzero(arrivals <= slot)
+            return int(arrived.max()) if arrived.size else -1
+
+        made: list[list[NeighbourPlan]] = [[c.initial_plan()] for c in ctrls]  # by index
+        x_true = [plant.x.copy()]
+        rho_true = [plant.rho.copy()]
+        cmds = np.zeros((n, samples, 2))
+        for o in own:
+            o.reset()
+        applied = np.zeros((n, 2))
+        for k in range(samples):
+            x_k, rho_k = x_true[k], rho_true[k]
+            for i, c in enumerate(ctrls):
+                got = newest(state_due[i], k)
+                if got >= 0:
+                    own[i].observe(got, x_true[got][i], float(rho_true[got][i]))
+                if got == k:
+                    x, rho = x_k[i].copy(), float(rho_k[i])
+                else:
+                    x, rho = own[i].estimate(k)
+                    trs[i].states_predicted += 1
+                plans = {}
+                for j in sources[i]:
+                    index = newest(plan_due[(j, i)], k - 1)
+                    plans[j] = made[j][index] if index >= 0 else defaults[j]
+                    if j in c.listens_to and index != k:
+                        trs[i].stale_plans += 1
+                n_h = c.horizon(k)
+                preds = {j: predict(plans[j], k, n_h) for j in c.listens_to}
+                r = c.solve(k, x, rho, preds)
+                cmds[i, k] = r.u
+                own[i].commanded(k, r.u)
+                tr = trs[i]
+                tr.x[k], tr.rho[k] = x_k[i], rho_k[i]
+                tr.solve_ms[k] = r.solve_ms
+                tr.terminal_residual[k] = r.terminal_residual
+                tr.failed_solves += r.status != "solved"
+                made[i].append(NeighbourPlan(k, r.rho_plan, scenario.robots[i].rho_rate))
+            for i in range(n):
+                index = newest(cmd_due[i], k)
+                if index >= 0:
+                    applied[i] = cmds[i, index]
+                if index != k:
+                    trs[i].held_commands += 1
+                trs[i].u[k] = applied[i]
+            x_next, rho_next = plant.step(k, applied)
+            x_true.append(x_next)
+            rho_true.append(rho_next)
+        for i, tr in enumerate(trs):
+            tr.x[samples], tr.rho[samples] = x_true[samples][i], rho_true[samples][i]
+        it = Iteration(q, spec.kind, spec.controller, trs, params=dict(spec.params))
+        it.evaluate(scenario)
+        for i, learner in enumerate(learners):
+            learner.remember(it.robot_memory(i))
+        result.iterations.append(it)
+    result.converged = schedule.converged(result.iterations)
+    result.wall_s = time.perf_counter() - start
+    return result

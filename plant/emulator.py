@@ -274,7 +274,9 @@ class PlantEmulator:
         """The slot's wait is over: deliver what is due, then step (or, after slot −1,
         publish the states of sample 0)."""
         if self.relay is not None:
-            self.relay.close(self._now())
+            # After the last slot no one decides again: its plans would only reach agents
+            # that have moved on to the next iteration (and count them as stale).
+            self.relay.close(self._now(), plans=self.k < self.samples - 1)
             if self.k < 0:
                 self.k = 0
                 self.t0 = time.monotonic()

@@ -91,9 +91,11 @@ class RadioRelay:
             for i in range(self.n):
                 self._publish_tick(i, self.newest_state(i), self.announced(i))
 
-    def close(self, now: float) -> None:
-        """The end of a slot: deliver the plans and commands due by `now`."""
-        self._deliver_plans(now)
+    def close(self, now: float, *, plans: bool = True) -> None:
+        """The end of a slot: deliver the commands and (unless `plans` is false: after the
+        last slot, when nobody decides again) the plans due by `now`."""
+        if plans:
+            self._deliver_plans(now)
         self._deliver_commands(now)
 
     def flush(self, now: float) -> None:

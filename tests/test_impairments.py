@@ -1,17 +1,18 @@
 """The radio's impairments: the seeded link models converge to what they are configured
 with, latency counts in whole samples in lockstep, every fate is a function of the seed
 and the message alone, bad settings are one-line bad input — and, with real processes,
-a lossy run completes with finite Φ and counts what it lost, and the same seed gives the
-same run bit for bit."""
+a lossy run completes with finite Φ and counts what it lost, the same seed gives the
+same run bit for bit, and an impaired run is exactly the in-process `simulate_radio`."""
 
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import PATIENT, launch_argv, running, summary
+from netutil import PATIENT, launch_argv, running, short_scenario, summary
 
 from ildmpc.model import nominal_model
 from ildmpc.radio import (
@@ -29,8 +30,11 @@ from ildmpc.radio import (
     loss_sequence,
     parse_impair,
     radio_from_dict,
+    simulate_radio,
 )
 from ildmpc.scenario import ScenarioError, load_scenario
+from ildmpc.simulate import simulate
+from ildmpc.summary import DEGRADATION
 from orchestrator import cli
 
 SCENARIO = load_scenario("lane-change")
@@ -299,7 +303,9 @@ def launched(out: Path, *args: str) -> dict:
     with running(launch_argv(out, *SHORT, *args)) as proc:
         _, stderr = proc.communicate(timeout=TIMEOUT)
     assert proc.returncode == 0, stderr
-    return summary(out)
+    s = summary(out)
+    s["stderr"] = stderr
+    return s
 
 
 def phis(s: dict) -> list[float]:
@@ -332,19 +338,46 @@ def test_a_run_at_20_percent_loss_on_the_plan_links_completes_and_counts_it(
     assert phis(c) != phis(a)
 
 
-def test_a_run_with_every_link_lossy_and_late_terminates_with_finite_phi(tmp_path: Path) -> None:
+def test_a_run_with_every_link_lossy_and_late_is_the_in_process_radio_run_to_the_bit(
+    tmp_path: Path,
+) -> None:
+    """Bounded waits everywhere: a run with lost and late plans, states and commands
+    terminates with finite Φ — and it is exactly `simulate_radio` with the same radio:
+    the same Φ to the last bit and the same counts of everything lost, late, stale, held
+    and predicted."""
     radio = tmp_path / "radio.toml"
     radio.write_text(
-        "[radio]\nimpair = 'all'\nloss = 0.3\nburst = 3\nseed = 2\n"
+        "[radio]\nimpair = 'all'\nloss = 0.2\nburst = 2\njitter_ms = 150\nseed = 5\n"
         "[[radio.links]]\nfrom = 'plant'\nto = 2\nlatency_ms = 100\njitter_ms = 100\n"
         "[[radio.links]]\nfrom = 4\nto = 'plant'\nlatency_ms = 150\n"
+        "[[radio.links]]\nfrom = 2\nto = 1\nlatency_ms = 300\nloss = 0\n"
     )
     s = launched(tmp_path / "run", "--radio", str(radio))
     assert all(math.isfinite(p) for p in phis(s))
     d = s["degradation"]
-    for name in ("plans_lost", "states_lost", "commands_lost", "states_late", "commands_late"):
+    for name in DEGRADATION:
         assert d[name] > 0, name
-    assert d["states_predicted"] >= d["states_lost"] and d["held_commands"] >= d["commands_lost"]
-    # Only robot 2's state link and robot 4's command link are late.
-    assert sum(it["per_robot"]["states_late"][1] for it in s["iterations"]) == d["states_late"]
-    assert sum(it["per_robot"]["commands_late"][3] for it in s["iterations"]) == d["commands_late"]
+
+    scenario = short_scenario("lane-change", 30)
+    config = radio_from_dict(tomllib.loads(radio.read_text())["radio"], scenario)
+    expected = simulate_radio(scenario, "ildmpc", 1, config)
+    assert phis(s) == [it.phi for it in expected.iterations]
+    # Counted by the plant (in its states) and by the agents (in their commands). On a
+    # machine loaded enough that a command reaches the orchestrator more than its grace
+    # after the iteration's last state, the orchestrator goes on without it (and says so).
+    counted = [n for n in DEGRADATION if n not in ("stale_plans", "states_predicted")]
+    if "never reached the orchestrator" not in s["stderr"]:
+        counted = list(DEGRADATION)
+    for entry, it in zip(s["iterations"], expected.iterations, strict=True):
+        for name in counted:
+            want = [getattr(r, name) for r in it.robots]
+            assert entry["per_robot"][name] == want, (entry["q"], name, s.get("restarts"))
+    assert s["messages_rejected"]["fleet"] == 0  # no late plan is mistaken for a stale one
+
+
+def test_the_in_process_radio_run_without_impairment_is_simulate() -> None:
+    scenario = short_scenario("lane-change", 30)
+    plain = simulate(scenario, "ildmpc", 1)
+    radio = simulate_radio(scenario, "ildmpc", 1, RadioConfig())
+    assert [it.phi for it in radio.iterations] == [it.phi for it in plain.iterations]
+    assert all(r.messages_lost == 0 for it in radio.iterations for r in it.robots)
