@@ -318,7 +318,16 @@ class Agent:
         # The plans made at k − 1 (at k = 0: the initial plans, s = −1).
         want = (self.q, k - 1)
         missing = sum(want not in self.buffer[j] for j in self.listens_to)
-        if missing and not self._missed(want):
+        # Worth waiting for only while nothing newer has come from that robot: a plan
+        # older than one already received would be rejected as stale (e.g. the plans a
+        # crashed agent never made, once its replacement has joined and sent a newer one).
+        coming = [
+            j
+            for j in self.listens_to
+            if want not in self.buffer[j]
+            and (self.plan_seen[j] is None or self.plan_seen[j] < want)
+        ]
+        if coming and not self._missed(want):
             if self.deadline is None:
                 self.deadline = Deadline(self.plan_timeout)
                 return
