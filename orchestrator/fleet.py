@@ -17,6 +17,11 @@ memory from the queryable, the current iteration and its newest state from the j
 — while the plant holds its last command (counted in the iteration memory as held
 commands). The plant dying fails the run. Every child is gone when `run` returns or
 raises, whatever the reason.
+
+Remote agents (`remote`: robots whose agents run on other hosts, started there with the
+run's key file and credentials) are not spawned: the orchestrator waits for them to join,
+and when one dies it waits for it to come back (its host's service manager restarts it),
+which counts as a restart too.
 """
 
 from __future__ import annotations
@@ -124,6 +129,7 @@ class FleetConfig:
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
     faults: Sequence[Fault] = ()
+    remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
 
 
@@ -131,7 +137,7 @@ class FleetConfig:
 class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
-    proc: subprocess.Popen
+    proc: subprocess.Popen | None  # None: a remote agent, not ours to start or kill
     robot: int | None = None  # 0-based, for an agent
     generation: int = 0  # 0: the first process of this role; n: its n-th replacement
     state: str = STARTING
@@ -379,7 +385,10 @@ class Fleet:
     def _spawn(self) -> None:
         self.children.append(self._start("plant", self.keys.alive("plant"), self._plant_argv()))
         for i in range(self.n):
-            self.children.append(self._start_agent(i))
+            if i in self.config.remote:
+                self.children.append(Child(f"agent {i + 1}", self.keys.alive("agent", i), None, i))
+            else:
+                self.children.append(self._start_agent(i))
 
     def _start_agent(self, i: int, generation: int = 0) -> Child:
         child = self._start(
@@ -415,6 +424,7 @@ class Fleet:
         return child
 
     def _watch(self, child: Child) -> None:
+        assert child.proc is not None
         self.events.put("exit", child, child.proc.wait())
 
     def _wait_until_up(self, phase: str) -> None:
@@ -470,10 +480,11 @@ class Fleet:
             # Its exit status, if it has one, says more than the token's loss (a process
             # that exited lost its token a few ms before the kernel reaped it).
             with suppress(subprocess.TimeoutExpired):
-                code = child.proc.wait(timeout=1.0 if child.robot is None else 0.05)
-                child.returncode = code
-                self._died(child, _how(code))
-                return
+                if child.proc is not None:
+                    code = child.proc.wait(timeout=1.0 if child.robot is None else 0.05)
+                    child.returncode = code
+                    self._died(child, _how(code))
+                    return
             self._died(child, "lost its liveliness (hung or cut off)")
         elif tag in ("state", "cmd"):
             self.rejections.add(event[1], Rejected(STALE, f"a {tag} between iterations"))
@@ -488,7 +499,7 @@ class Fleet:
         is replaced while restarts are left."""
         detected = time.monotonic()
         killed = False
-        if child.proc.poll() is None:
+        if child.proc is not None and child.proc.poll() is None:
             child.proc.kill()  # a hung process: SIGKILL works on a stopped one too
             child.returncode = child.proc.wait()
             killed = True
@@ -512,14 +523,22 @@ class Fleet:
         if fault_at is not None:
             restart.since_fault_s = detected - fault_at
         self.restarts.append(restart)
-        replacement = self._start_agent(child.robot, child.generation + 1)
-        self.retired.append(child)
+        if child.proc is None:  # remote: its host restarts it; it joins again when back
+            replacement = Child(child.name, child.token, None, child.robot, child.generation + 1)
+        else:
+            replacement = self._start_agent(child.robot, child.generation + 1)
+            self.retired.append(child)
         self.children[self.children.index(child)] = replacement
         text = (
             f"{child.name} {how} during {where}"
             + ("" if fault_at is None else f", {restart.since_fault_s:.2f} s after the fault")
             + ("; killed it" if killed else "")
-            + f"; restarting it ({len(self.restarts)} of {cfg.max_restarts})"
+            + (
+                f"; restarting it ({len(self.restarts)} of {cfg.max_restarts})"
+                if child.proc is not None
+                else f"; waiting for it to come back ({len(self.restarts)} of "
+                f"{cfg.max_restarts}, it runs on another host)"
+            )
         )
         log.info("%s", text)
         self._on_event(text)
@@ -639,7 +658,8 @@ class Fleet:
         for fault in [f for f in self._faults if (f.q, f.k) == (q, k)]:
             self._faults.remove(fault)
             child = self._current(self.keys.alive("agent", fault.robot))
-            if child is None or child.proc.poll() is not None:
+            if child is None or child.proc is None or child.proc.poll() is not None:
+                log.warning("fault %s: no local agent process to send it to", fault)
                 continue
             log.info("fault: %s (pid %d)", fault, child.proc.pid)
             self._on_event(f"fault: {fault}")
@@ -702,7 +722,7 @@ class Fleet:
         self._phase = "stop"
         self._control.put(encode_control(0, STOP, reason="run finished", auth=self.auth))
         deadline = Deadline(10.0)
-        while any(c.returncode is None for c in self.children):
+        while any(c.returncode is None and c.proc is not None for c in self.children):
             event = self.events.get(deadline.left())
             if event is None:
                 log.warning("children still running 10 s after stop; terminating them")
@@ -717,7 +737,7 @@ class Fleet:
 
     def _shutdown(self) -> None:
         """Every child gone, every declaration undone, the session closed. Idempotent."""
-        everyone = [*self.children, *self.retired]
+        everyone = [c for c in (*self.children, *self.retired) if c.proc is not None]
         if self._control is not None and any(c.proc.poll() is None for c in everyone):
             with suppress(zenoh.ZError):
                 self._control.put(

@@ -52,6 +52,7 @@ from orchestrator.zenoh_util import (
 ROUTER_FILE = "router.json5"
 DICTIONARY_FILE = "passwords.txt"
 KEY_FILE = "run.key"
+INDEX_FILE = "deployment.json"  # the run id and the users, for `launch --deployment`
 
 # Message kinds of Zenoh's access control, by what a process does: what it sends in
 # (ingress) and what the router sends it (egress).
@@ -85,6 +86,8 @@ class Deployment:
     """The files of one locked-down run."""
 
     directory: Path
+    run_id: str
+    robots: int
     router: Path  # the router's config: dictionary, access control
     clients: dict[str, Path]  # user → its client config (credentials only)
     key_file: Path | None  # the run's message-authentication key, if written
@@ -277,7 +280,37 @@ def write_deployment(
     if key is not None:
         key_file = directory / KEY_FILE
         _write_private(key_file, wire.format_key(key))
-    return Deployment(directory, router, clients, key_file)
+    index = {"run_id": keys.run_id, "robots": scenario.n, "users": sorted(clients)}
+    _write_private(directory / INDEX_FILE, (json.dumps(index, indent=2) + "\n").encode())
+    return Deployment(directory, keys.run_id, scenario.n, router, clients, key_file)
+
+
+def read_deployment(directory: Path) -> Deployment:
+    """The deployment `write_deployment` wrote into `directory`; ValueError (one line,
+    naming the file) if it is not one."""
+    index_path = directory / INDEX_FILE
+    try:
+        index = json.loads(index_path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{index_path}: {exc.strerror} (not a deployment directory)") from None
+    except ValueError:
+        raise ValueError(f"{index_path}: not JSON") from None
+    run_id, robots, names = index.get("run_id"), index.get("robots"), index.get("users")
+    if not isinstance(run_id, str) or not isinstance(robots, int) or not isinstance(names, list):
+        raise ValueError(f"{index_path}: run_id, robots or users missing")
+    clients = {str(user): directory / f"{user}.json5" for user in names}
+    for path in [directory / ROUTER_FILE, *clients.values()]:
+        if not path.is_file():
+            raise ValueError(f"{path}: missing from the deployment")
+    key_file = directory / KEY_FILE
+    return Deployment(
+        directory,
+        run_id,
+        robots,
+        directory / ROUTER_FILE,
+        clients,
+        key_file if key_file.is_file() else None,
+    )
 
 
 # --------------------------------------------------------------------------- command line

@@ -9,7 +9,11 @@
 - `--key-file FILE`: the run's message-authentication key (default: a fresh random one,
   handed to the children on a pipe; a file for agents on other hosts);
 - `--secure`: a locked-down router with per-run credentials and access control
-  (orchestrator/secure.py), written to `<out>/secure/<run-id>/` with mode 0600.
+  (orchestrator/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
+- `--deployment DIR`: a locked-down deployment written by `python -m orchestrator.secure`
+  (router config, credentials, run key, run id) — the multi-host setup of deploy/README.md;
+- `--remote ROBOTS`: robots whose agents run on other hosts (deploy/README.md): not
+  started here; the run waits for them to join, and for a dead one to come back.
 
 Also what `resume` needs: the launch options as run metadata (`launch_options`).
 """
@@ -25,7 +29,7 @@ from typing import Any
 from ildmpc.wire import Keys
 from orchestrator.cli import BadInput
 from orchestrator.fleet import Fault, Fleet, FleetConfig
-from orchestrator.secure import Deployment, write_deployment
+from orchestrator.secure import Deployment, read_deployment, write_deployment
 from orchestrator.zenoh_util import RunKeyError, read_key_file
 
 _FAULT = re.compile(r"(\d+)@(\d+):(\d+)")
@@ -39,6 +43,16 @@ def fault_spec(text: str) -> tuple[int, int, int]:
         )
     robot, q, k = (int(g) for g in match.groups())
     return robot, q, k
+
+
+def robot_list(text: str) -> list[int]:
+    try:
+        robots = sorted({int(part) for part in text.split(",") if part.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be robots like 2,5, got {text!r}") from None
+    if not robots:
+        raise argparse.ArgumentTypeError(f"must be robots like 2,5, got {text!r}")
+    return robots
 
 
 def non_negative_int(text: str) -> int:
@@ -84,6 +98,21 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
         help="the agents' Zenoh lease in ms: a hung agent is dead after about this (default 1000)",
     )
     g.add_argument(
+        "--deployment",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a deployment from python -m orchestrator.secure: its router config, "
+        "credentials, run key and run id",
+    )
+    g.add_argument(
+        "--remote",
+        type=robot_list,
+        default=[],
+        metavar="ROBOTS",
+        help="robots (e.g. 4,5) whose agents run on other hosts: not started here",
+    )
+    g.add_argument(
         "--secure",
         action="store_true",
         help="user/password authentication and access control on the router, with "
@@ -106,6 +135,37 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
         raise BadInput(f"--lease: {args.lease} ms is not 100 … 600000")
     if args.secure and args.zenoh_config is not None:
         raise BadInput("--secure writes its own router config: leave out --zenoh-config")
+    for robot in args.remote:
+        if not 1 <= robot <= n:
+            raise BadInput(f"--remote: robot {robot} is not one of 1 … {n}")
+    if args.remote and args.secure:
+        raise BadInput(
+            "--remote with --secure: remote agents need their credentials before the run; "
+            "write one with python -m orchestrator.secure and give --deployment"
+        )
+    if args.deployment is not None:
+        if args.secure or args.zenoh_config is not None:
+            raise BadInput(
+                "--deployment has its own router config: leave out --secure and --zenoh-config"
+            )
+        try:
+            deployment = read_deployment(args.deployment)
+        except ValueError as exc:
+            raise BadInput(f"--deployment: {exc}") from None
+        if args.run_id is not None and args.run_id != deployment.run_id:
+            raise BadInput(
+                f"--run-id: {args.run_id} is not the deployment's run id {deployment.run_id}"
+            )
+        if deployment.robots != n:
+            raise BadInput(
+                f"--deployment: it is for {deployment.robots} robots, the scenario has {n}"
+            )
+        config.run_id = deployment.run_id
+        config.zenoh_config = deployment.router
+        config.child_configs = dict(deployment.clients)
+        if args.key_file is None and deployment.key_file is not None:
+            args.key_file = deployment.key_file
+    config.remote = tuple(robot - 1 for robot in args.remote)
     config.faults = faults
     config.max_restarts = args.max_restarts
     config.lease_ms = args.lease

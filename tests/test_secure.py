@@ -29,6 +29,7 @@ import zenoh
 from netutil import (
     PATIENT,
     REPO,
+    children_of,
     group_members,
     kill_group,
     launch_argv,
@@ -458,3 +459,94 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
     s = assert_reproduces_simulate(out, samples, iterations)
     # Robot 2's garbage on its own key reached the fleet (and was rejected there).
     assert s["messages_rejected"]["orchestrator"] >= 1
+
+
+# --------------------------------------------------------------------------- other hosts
+
+
+def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash(
+    tmp_path: Path,
+) -> None:
+    """deploy/README.md on loopback: a deployment written by `python -m orchestrator.secure`,
+    the orchestrator on it with robot 5 remote, and robot 5's agent started by hand with its
+    credentials and the key file — killed mid-run and started again, as its host's service
+    manager would."""
+    samples, iterations, deployment = 20, 1, tmp_path / "lab"
+    python = launch_argv(tmp_path)[0]
+    scenario = ["--scenario", "lane-change", "--samples", str(samples)]
+    made = subprocess.run(
+        [
+            python,
+            "-m",
+            "orchestrator.secure",
+            *scenario,
+            "--run-id",
+            "lab",
+            "--out",
+            str(deployment),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert made.returncode == 0, made.stderr
+    endpoint = free_endpoint()
+    out = tmp_path / "run"
+    argv = [
+        *launch_argv(out, "--iterations", str(iterations), *PATIENT, endpoint=endpoint),
+        *scenario,
+        "--deployment",
+        str(deployment),
+        "--remote",
+        "5",
+    ]
+    argv.remove("--run-id")
+    argv.remove("t")  # the deployment's run id
+    robot5 = [
+        python,
+        "-m",
+        "agents",
+        "--robot",
+        "5",
+        "--connect",
+        endpoint,
+        "--run-id",
+        "lab",
+        *scenario,
+        "--zenoh-config",
+        str(deployment / "robot5.json5"),
+        "--key-file",
+        str(deployment / "run.key"),
+        "--plan-timeout",
+        "30",
+    ]
+    remote: list[subprocess.Popen] = []
+    try:
+        with launched(argv, tmp_path / "stderr") as proc:
+            assert line_starting(proc, "router: ") == f"router: {endpoint} (run id lab)"
+            for _ in range(1000):  # bounded: the children start right after that line
+                local = [c for c in children_of(proc.pid) if "-m agents" in c[1]]
+                if len(local) == 4:
+                    break
+                time.sleep(0.01)
+            assert sorted(cmd.split("--robot ")[1].split()[0] for _, cmd in local) == list("1234")
+            remote.append(subprocess.Popen(robot5, cwd=REPO, start_new_session=True))
+            line_starting(proc, "  iteration 0")
+            remote[0].kill()  # the host's agent crashes …
+            remote[0].wait(timeout=TIMEOUT)
+            remote.append(subprocess.Popen(robot5, cwd=REPO, start_new_session=True))  # … is back
+            proc.communicate(timeout=TIMEOUT)
+            stderr = (tmp_path / "stderr").read_text()
+            assert proc.returncode == 0, stderr
+            assert remote[1].wait(timeout=TIMEOUT) == 0  # it left at the run's stop
+        assert "agent 5 " in stderr and "waiting for it to come back (1 of 3" in stderr
+    finally:
+        for agent in remote:
+            kill_group(agent.pid)
+            agent.wait(timeout=10)
+    s = summary(out)
+    assert s["run_id"] == "lab"
+    assert len(s["iterations"]) == 3 and all(math.isfinite(it["phi"]) for it in s["iterations"])
+    (restart,) = s["restarts"]
+    assert restart["robot"] == 5 and not restart["killed"] and restart["back_s"] is not None
