@@ -635,3 +635,21 @@ def test_well_formed_nonsense_never_gets_past_the_validator(
     result = check(decode, payload, AUTH)
     if tagging != "run key":
         assert isinstance(result, Rejected) and result.reason in (FORGED, MALFORMED)
+
+
+def test_a_tag_made_as_docs_protocol_md_says_is_the_encoders_tag() -> None:
+    """§4.9 by hand: the map with `mac` = 16 zero bytes last, packed; HMAC-SHA256 of the
+    origin key, a zero byte and the packed bytes before the tag, first 16 bytes."""
+    import hashlib
+    import hmac
+
+    key = bytes(range(32))
+    body = {"v": 1, "type": "plan", "sender": "agent/2", "q": 3, "k": 7}
+    body.update(rho=[float(v) for v in range(11)], x=[0.0, 0.0, 0.0], initial=False)
+    packed = msgpack.packb({**body, "mac": bytes(16)}, use_bin_type=True)
+    assert packed[-22:-16] == bytes.fromhex("a36d6163c410")
+    origin = b"ildmpc/run-7/robot/2/plan"
+    tag = hmac.new(key, origin + b"\0" + packed[:-16], hashlib.sha256).digest()[:16]
+    by_hand = packed[:-16] + tag
+    assert by_hand == wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH)
+    assert wire.decode_plan(by_hand, 1, LIMITS, auth=AUTH).k == 7
