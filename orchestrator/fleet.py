@@ -71,7 +71,13 @@ from ildmpc.wire import (
     new_key,
 )
 from orchestrator.store import IterationStore
-from orchestrator.zenoh_util import Deadline, EventQueue, free_endpoint, zenoh_config
+from orchestrator.zenoh_util import (
+    PARENT_ENV,
+    Deadline,
+    EventQueue,
+    free_endpoint,
+    zenoh_config,
+)
 
 log = logging.getLogger("orchestrator.fleet")
 
@@ -399,7 +405,7 @@ class Fleet:
 
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
         """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
-        env = {**os.environ, **_CHILD_ENV}
+        env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
         read, write = os.pipe()
         try:
             os.write(write, format_key(self.key))  # far below a pipe's capacity

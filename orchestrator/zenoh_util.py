@@ -243,16 +243,25 @@ def install_signal_handlers() -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+PARENT_ENV = "ILDMPC_PARENT_PID"  # set by the orchestrator for the children it starts
+
+
 def die_with_parent() -> None:
     """Linux: this process gets SIGKILL when its parent dies (no orphaned children even
-    if the orchestrator is killed with SIGKILL). Elsewhere: nothing."""
+    if the orchestrator is killed with SIGKILL). Elsewhere: nothing.
+
+    A child of the orchestrator knows its parent's pid (PARENT_ENV): if that parent is not
+    its parent any more, it died before prctl took effect, and the child leaves at once. A
+    process started otherwise (by hand, by systemd on a robot's host, whose parent is pid 1)
+    only asks for the signal."""
     if not sys.platform.startswith("linux"):
         return
-    with contextlib.suppress(OSError, AttributeError):
+    with contextlib.suppress(OSError, AttributeError, ValueError):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         pr_set_pdeathsig = 1
         libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
-        if os.getppid() == 1:  # the parent died before prctl took effect
+        expected = os.environ.get(PARENT_ENV)
+        if expected is not None and os.getppid() != int(expected):
             os._exit(EXIT_FAILURE)
 
 
