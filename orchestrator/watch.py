@@ -32,6 +32,7 @@ import zenoh
 from rich import get_console
 from rich.console import Console
 
+from ildmpc import wire
 from ildmpc.iteration import CONTROLLERS
 from ildmpc.scenario import Scenario
 from ildmpc.wire import CMD, CONTROL, STATE, Keys
@@ -41,10 +42,12 @@ from orchestrator.options import DEFAULT_SCENARIO, positive_int
 from orchestrator.zenoh_util import (
     EXIT_FAILURE,
     EXIT_OK,
+    RunKeyError,
     Terminated,
     add_zenoh_arguments,
     child_scenario,
     install_signal_handlers,
+    read_run_key,
     zenoh_config,
 )
 
@@ -221,6 +224,10 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise BadInput(f"--run-id: {exc}") from None
     scenario = child_scenario(args)
+    try:
+        args.run_key = read_run_key(args)  # with it, messages' tags are checked too
+    except RunKeyError as exc:
+        raise BadInput(str(exc)) from None
     console = get_console()
     install_signal_handlers()
     try:
@@ -240,6 +247,8 @@ def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> in
     deadline = time.monotonic() + args.wait
     with connect(args.connect, args, deadline) as session:
         run_id = args.run_id or choose_run(session, args.connect, deadline)
+        if getattr(args, "run_key", None) is not None:
+            wire.use_key(args.run_key, run_id)
         monitor = FleetMonitor(
             scenario, run_id=run_id, controller=args.controller, iterations=args.iterations
         )
