@@ -437,11 +437,11 @@ COLUMNS = (
     ("phi_rises", "Φ rises", "{:.2g}"),
     ("formation_error", "Ψ end/0", "{:.4f}"),
     ("formation_reached", "formed", "{}"),
-    ("plans_lost", "plans lost", "{:.4g}"),
-    ("stale_plans", "stale", "{:.4g}"),
-    ("held_commands", "held", "{:.4g}"),
-    ("states_predicted", "predicted", "{:.4g}"),
-    ("restarts", "restarts", "{:.3g}"),
+    ("plans_lost", "plans lost", "count"),
+    ("stale_plans", "stale", "count"),
+    ("held_commands", "held", "count"),
+    ("states_predicted", "predicted", "count"),
+    ("restarts", "restarts", "count"),
 )
 
 
@@ -450,17 +450,25 @@ def _cell(fmt: str, value: Any) -> str:
         return "yes" if value else "no"
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
+    if fmt == "count":  # a count, or a mean of counts
+        return f"{int(value)}" if float(value).is_integer() else f"{value:.1f}"
     return fmt.format(value)
 
 
-def aggregate(results: list[CaseResult], factor: str) -> list[dict[str, Any]]:
-    """Per value of `factor`: the cases that ran, and their metrics' means (booleans: how
-    many of them)."""
+def aggregate(results: list[CaseResult], factors: str | Sequence[str]) -> list[dict[str, Any]]:
+    """Per value of `factors` (one, or a combination of several): the cases that ran, and
+    their metrics' means (booleans: how many of them)."""
+    names = [factors] if isinstance(factors, str) else list(factors)
+
+    def levels(r: CaseResult) -> tuple[str, ...]:
+        return tuple(str(r.values[f]) for f in names)
+
     rows = []
-    for value in dict.fromkeys(r.values[factor] for r in results):
-        group = [r for r in results if r.values[factor] == value]
+    for value in dict.fromkeys(levels(r) for r in results):
+        group = [r for r in results if levels(r) == value]
         ok = [r for r in group if r.status == "ok"]
-        row: dict[str, Any] = {factor: value, "cases": len(group), "ok": len(ok)}
+        row: dict[str, Any] = dict(zip(names, value, strict=True))
+        row.update(cases=len(group), ok=len(ok))
         for key, _, _ in COLUMNS:
             values = [r.metrics[key] for r in ok]
             if not values:
@@ -476,6 +484,12 @@ def aggregate(results: list[CaseResult], factor: str) -> list[dict[str, Any]]:
     return rows
 
 
+def grouped(experiment: Experiment) -> list[str]:
+    """The factors a case is told by, once its seed is averaged out."""
+    factors = [f for f in experiment.factors if f != "seed"]
+    return factors or list(experiment.factors)
+
+
 def swept(experiment: Experiment) -> list[str]:
     """The factors to report against: every swept one but the seed (unless it is alone)."""
     factors = [f for f in experiment.factors if f != "seed" and len(experiment.factors[f]) > 1]
@@ -486,13 +500,16 @@ def markdown(experiment: Experiment, results: list[CaseResult]) -> str:
     lines = [f"## {experiment.name}", ""]
     if experiment.description:
         lines += [experiment.description, ""]
-    for factor in swept(experiment):
-        rows = aggregate(results, factor)
+    tables = [grouped(experiment)]  # every combination, means over the seeds
+    if len(tables[0]) > 1:
+        tables += [[f] for f in swept(experiment)]  # and each factor on its own
+    for names in tables:
+        rows = aggregate(results, names)
         columns = _nonzero(list(COLUMNS), rows)
-        heads = [factor, "cases", *(title for _, title, _ in columns)]
+        heads = [*names, "cases", *(title for _, title, _ in columns)]
         lines += ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
         for row in rows:
-            cells = [str(row[factor]), f"{row['ok']}/{row['cases']}"]
+            cells = [*(str(row[f]) for f in names), f"{row['ok']}/{row['cases']}"]
             for key, _, fmt in columns:
                 value = row[key]
                 cells.append(value if isinstance(value, str) else _cell(fmt, value))
@@ -559,9 +576,10 @@ def write_csv(path: Path, experiment: Experiment, results: list[CaseResult]) -> 
 
 
 def plot(path: Path, experiment: Experiment, results: list[CaseResult]) -> None:
-    """Per swept factor, a row: final Φ against the factor (every case, and the mean),
-    Φ per iteration for each of its values (the convergence), and the formation error at
-    the end against the factor."""
+    """Per swept factor, a row: final Φ against the factor (every case in grey; a line per
+    combination of the other swept factors, means over the seeds), Φ per iteration for each
+    of its values (the convergence, means over the other factors), and the formation error
+    at the end against the factor. Φ is drawn on a log scale when it spans decades."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -569,39 +587,59 @@ def plot(path: Path, experiment: Experiment, results: list[CaseResult]) -> None:
     from matplotlib.figure import Figure
 
     factors = swept(experiment)
-    fig = Figure(figsize=(13, 3.6 * len(factors)), dpi=100)
+    fig = Figure(figsize=(13, 3.7 * len(factors)), dpi=100)
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(factors), 3, squeeze=False)
     ok = [r for r in results if r.status == "ok"]
+    finals_all = [r.metrics["phi_final"] for r in ok if r.metrics["phi_final"] > 0]
+    log_phi = bool(finals_all) and max(finals_all) > 20 * min(finals_all)
     for row, factor in zip(axes, factors, strict=True):
         levels = list(dict.fromkeys(r.values[factor] for r in results))
         xs = _positions(levels)
         phi_ax, conv_ax, form_ax = row
-        means, forms = [], []
-        for x, level in zip(xs, levels, strict=True):
+        others = [f for f in grouped(experiment) if f != factor]
+        series = list(dict.fromkeys(tuple(r.values[f] for f in others) for r in results))
+        for combo in series:
+            means, forms = [], []
+            for x, level in zip(xs, levels, strict=True):
+                group = [
+                    r
+                    for r in ok
+                    if r.values[factor] == level and tuple(r.values[f] for f in others) == combo
+                ]
+                finals = [r.metrics["phi_final"] for r in group]
+                errors = [r.metrics["formation_error"] for r in group]
+                phi_ax.scatter([x] * len(finals), finals, color="0.65", s=14, zorder=2)
+                form_ax.scatter([x] * len(errors), errors, color="0.65", s=14, zorder=2)
+                means.append(np.mean(finals) if finals else math.nan)
+                forms.append(np.mean(errors) if errors else math.nan)
+            name = ", ".join(f"{f} = {v}" for f, v in zip(others, combo, strict=True))
+            style = {"marker": "o", "zorder": 3, "label": name or None}
+            if not others:
+                style["color"] = "black"
+            phi_ax.plot(xs, means, **style)
+            form_ax.plot(xs, forms, **style)
+        for level in levels:
             group = [r for r in ok if r.values[factor] == level]
-            finals = [r.metrics["phi_final"] for r in group]
-            phi_ax.scatter([x] * len(finals), finals, color="0.6", s=14, zorder=2)
-            means.append(np.mean(finals) if finals else math.nan)
-            errors = [r.metrics["formation_error"] for r in group]
-            form_ax.scatter([x] * len(errors), errors, color="0.6", s=14, zorder=2)
-            forms.append(np.mean(errors) if errors else math.nan)
             if group:
                 length = min(len(r.phi) for r in group)
                 curve = np.mean([r.phi[:length] for r in group], axis=0)
                 conv_ax.plot(range(length), curve, marker="o", ms=3, label=f"{factor} = {level}")
-        phi_ax.plot(xs, means, color="black", marker="o", zorder=3)
-        form_ax.plot(xs, forms, color="black", marker="o", zorder=3)
         form_ax.axhline(experiment.formation_tolerance, color="0.4", linestyle=":", lw=1)
         for ax in (phi_ax, form_ax):
             ax.set_xticks(xs, [str(v) for v in levels])
             ax.set_xlabel(factor)
+        if others:
+            phi_ax.legend(fontsize=7)
         phi_ax.set_ylabel("final Φ")
         phi_ax.set_title(f"final Φ against {factor}", fontsize=10)
         conv_ax.set_xlabel("iteration q (initial runs first)")
         conv_ax.set_ylabel("$\\Phi^q$ (mean over cases)")
         conv_ax.set_title("convergence", fontsize=10)
         conv_ax.legend(fontsize=7)
+        if log_phi:
+            phi_ax.set_yscale("log")
+            conv_ax.set_yscale("log")
         form_ax.set_ylabel("Ψ at the end / Ψ(0)")
         form_ax.set_yscale("log")
         form_ax.set_title("formation error at the end (dotted: tolerance)", fontsize=10)

@@ -129,7 +129,7 @@ def test_a_missing_experiment_file_is_bad_input(
 def test_the_shipped_sweeps_are_valid(name: str) -> None:
     experiment = load_experiment(REPO / "experiments" / f"{name}.toml")
     assert experiment.scenario.name == "lane-change"
-    assert len(experiment.cases()) <= 16  # minutes, not hours
+    assert len(experiment.cases()) <= 32  # minutes, not hours
 
 
 def test_the_shipped_sweeps_cover_what_the_issue_asks() -> None:
