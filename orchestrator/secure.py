@@ -239,8 +239,22 @@ def _write_private(path: Path, data: bytes) -> None:
         f.write(data)
 
 
+def dump(value: Any, indent: int = 0) -> str:
+    """JSON (valid JSON5) for people: maps one entry a line, lists of scalars on one line."""
+    pad = "  " * (indent + 1)
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        items = [f"{pad}{json.dumps(k)}: {dump(v, indent + 1)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + "  " * indent + "}"
+    if isinstance(value, list) and any(isinstance(v, dict | list) for v in value):
+        items = [pad + dump(v, indent + 1) for v in value]
+        return "[\n" + ",\n".join(items) + "\n" + "  " * indent + "]"
+    return json.dumps(value)
+
+
 def _json5(header: str, body: dict[str, Any]) -> bytes:
-    return (f"// {header}\n" + json.dumps(body, indent=2) + "\n").encode()
+    return (f"// {header}\n" + dump(body) + "\n").encode()
 
 
 def write_deployment(

@@ -550,3 +550,15 @@ def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash
     assert len(s["iterations"]) == 3 and all(math.isfinite(it["phi"]) for it in s["iterations"])
     (restart,) = s["restarts"]
     assert restart["robot"] == 5 and not restart["killed"] and restart["back_s"] is not None
+
+
+def test_the_example_router_config_is_what_the_generator_writes() -> None:
+    from orchestrator.secure import router_config
+
+    path = REPO / "deploy" / "secure-router.example.json5"
+    text = "\n".join(line for line in path.read_text().splitlines() if not line.startswith("//"))
+    expected = router_config(
+        Path("/etc/ildmpc/lab/passwords.txt"), wire.Keys("lab"), load_scenario("lane-change")
+    )
+    assert json.loads(text) == expected
+    zenoh.Config.from_file(str(path))  # and Zenoh reads it
