@@ -21,7 +21,8 @@ from typing import Any
 
 from rich.console import Console
 
-from orchestrator.cli import BadInput
+from ildmpc.iteration import Schedule
+from orchestrator.cli import EXIT_OK, BadInput
 from orchestrator.store import FILENAME, IterationStore, StoreError
 
 # Options whose stored value is a path, and those that are lists of tuples.
@@ -97,6 +98,16 @@ def run(args: argparse.Namespace) -> int:
     largs.verbose = args.verbose
     largs.resume = True
     console = Console(soft_wrap=True, highlight=False)
+    config = launch.config_from_args(largs)  # bad stored options are bad input here
+    with IterationStore(path, readonly=True) as store:
+        done = store.iterations()
+    schedule = Schedule(config.scenario, config.controller, config.iterations)
+    if schedule.next(done) is None and (args.dir / "summary.json").is_file():
+        console.print(
+            f"resume: {args.dir} is complete ({len(done)} iterations); nothing to do "
+            f"(summary: {args.dir / 'summary.json'})"
+        )
+        return EXIT_OK
     console.print(
         f"resuming {args.dir}: {len(finished)} iterations finished "
         f"({', '.join(map(str, finished)) or 'none'}); the run continues at iteration "

@@ -218,6 +218,11 @@ def test_a_killed_orchestrator_is_resumed_with_every_finished_iteration_intact(
     for it in s["iterations"]:
         if it["q"] in phis:
             assert it["phi"] == pytest.approx(phis[it["q"]], rel=1e-12)
+    # A finished run has nothing to resume (and nothing is started).
+    again = subprocess.run(resume, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0, again.stderr
+    assert "is complete (5 iterations); nothing to do" in again.stdout
+    assert finished_rows(out / "memory.sqlite") == after
 
 
 def test_resume_needs_a_launch_run_directory(tmp_path: Path) -> None:
