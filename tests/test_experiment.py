@@ -87,6 +87,42 @@ def test_a_tiny_sweep_runs_every_case_as_a_launch_and_writes_its_table_and_plot(
     assert (out / "experiment.toml").read_text() == TINY
 
 
+def run_experiment(spec: Path, out: Path) -> tuple[str, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator", "experiment", str(spec), "--out", str(out)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert group_members(proc.pid) == []
+    return stdout, stderr
+
+
+def test_a_kill_in_the_sweep_is_a_launch_with_an_agent_killed_and_restarted(
+    tmp_path: Path,
+) -> None:
+    spec = tmp_path / "kill.toml"
+    spec.write_text(TINY.replace("loss = [0.0, 0.5]", 'kill = ["2@1:5"]'))
+    stdout, _ = run_experiment(spec, tmp_path / "out")
+    with (tmp_path / "out" / "results.csv").open() as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["status"] == "ok", stdout
+    assert int(row["restarts"]) == 1
+    command = (tmp_path / "out" / "cases" / "001" / "command.txt").read_text()
+    assert "--kill 2@1:5" in command
+    summary = json.loads((tmp_path / "out" / "cases" / "001" / "run" / "summary.json").read_text())
+    assert [(r["robot"], r["q"], r["k"]) for r in summary["restarts"]] == [(2, 1, 5)]
+
+
 @pytest.mark.parametrize(
     ("change", "field"),
     [

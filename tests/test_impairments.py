@@ -381,3 +381,20 @@ def test_the_in_process_radio_run_without_impairment_is_simulate() -> None:
     radio = simulate_radio(scenario, "ildmpc", 1, RadioConfig())
     assert [it.phi for it in radio.iterations] == [it.phi for it in plain.iterations]
     assert all(r.messages_lost == 0 for it in radio.iterations for r in it.robots)
+
+
+def test_a_real_time_run_with_every_link_impaired_completes(tmp_path: Path) -> None:
+    """--realtime: the links delay in seconds and the plant steps on the clock; the run
+    still ends, with finite Φ. A state 30–50 ms late misses the start of its sample (the
+    robot predicts it); a command that late still makes its step (only lost ones are held)."""
+    radio = tmp_path / "radio.toml"
+    radio.write_text("[radio]\nimpair = 'all'\nloss = 0.2\nlatency_ms = 30\njitter_ms = 20\n")
+    argv = launch_argv(tmp_path / "run", "--samples", "12", "--iterations", "1", "--realtime")
+    with running([*argv, *PATIENT, "--radio", str(radio)]) as proc:
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+    assert proc.returncode == 0, stderr
+    s = summary(tmp_path / "run")
+    assert all(math.isfinite(p) for p in phis(s))
+    d = s["degradation"]
+    assert d["plans_late"] > 0 and d["states_late"] > 0 and d["commands_late"] > 0
+    assert d["states_predicted"] > 0 and d["held_commands"] > 0
