@@ -49,22 +49,38 @@ def launch_argv(out: Path, *args: str, endpoint: str | None = None, run_id: str 
 @contextlib.contextmanager
 def running(argv: Sequence[str], **popen: Any) -> Iterator[subprocess.Popen]:
     """A process in its own process group, killed with the group when the block ends."""
-    proc = subprocess.Popen(
-        list(argv),
-        cwd=REPO,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+    options: dict[str, Any] = {
+        "cwd": REPO,
+        "stdin": subprocess.DEVNULL,
+        "stdout": subprocess.PIPE,
+        "stderr": subprocess.PIPE,
+        "text": True,
+        "start_new_session": True,
         **popen,
-    )
+    }
+    proc = subprocess.Popen(list(argv), **options)
     try:
         yield proc
     finally:
         kill_group(proc.pid)
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.communicate(timeout=10)
+
+
+@contextlib.contextmanager
+def running_logged(argv: Sequence[str], log: Path) -> Iterator[subprocess.Popen]:
+    """Like `running`, with stderr written to `log` (stdout stays a pipe, read by line)."""
+    with log.open("w") as err, running(argv, stderr=err) as proc:
+        yield proc
+
+
+def line_starting(proc: subprocess.Popen, prefix: str) -> str:
+    """The first line of proc's stdout that starts with prefix (stripped)."""
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.startswith(prefix):
+            return line.strip()
+    raise AssertionError(f"the process ended before printing {prefix!r}: {proc.wait()}")
 
 
 def kill_group(pgid: int) -> None:

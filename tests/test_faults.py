@@ -6,14 +6,12 @@ bounded by --max-restarts. Every test kills its whole process group when it ends
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import signal
 import sqlite3
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,8 +20,9 @@ from netutil import (
     alive,
     children_of,
     group_members,
-    kill_group,
     launch_argv,
+    line_starting,
+    running_logged,
     summary,
 )
 
@@ -32,36 +31,6 @@ TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 # neighbours are not held too; waits far above a sample's work on a shared machine.
 TIMEOUTS = ["--plan-timeout", "0.5", "--cmd-timeout", "1.5", "--stall-timeout", "60"]
 HUNG_DETECTION_BOUND_S = 2.0  # the issue's bound; the agents' lease is 1 s
-
-
-@contextlib.contextmanager
-def orchestrator(argv: list[str], log: Path) -> Iterator[subprocess.Popen]:
-    """The orchestrator in its own process group (stdout a pipe, stderr to `log`), the
-    whole group killed when the block ends, passed or failed."""
-    with log.open("w") as err:
-        proc = subprocess.Popen(
-            argv,
-            cwd=REPO,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=err,
-            text=True,
-            start_new_session=True,
-        )
-        try:
-            yield proc
-        finally:
-            kill_group(proc.pid)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.communicate(timeout=10)
-
-
-def read_until(proc: subprocess.Popen, prefix: str) -> str:
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if line.startswith(prefix):
-            return line
-    raise AssertionError(f"the orchestrator ended before printing {prefix!r}: {proc.wait()}")
 
 
 def agent_pids(orchestrator_pid: int, robot: int) -> list[int]:
@@ -94,8 +63,8 @@ def assert_complete(out: Path, iterations: int) -> dict:
 def test_an_agent_killed_mid_iteration_is_restarted_and_the_run_completes(tmp_path: Path) -> None:
     out, log = tmp_path / "run", tmp_path / "stderr"
     argv = launch_argv(out, "--samples", "30", "--iterations", "1", *TIMEOUTS)
-    with orchestrator(argv, log) as proc:
-        read_until(proc, "  iteration 0")
+    with running_logged(argv, log) as proc:
+        line_starting(proc, "  iteration 0")
         victim = agent_pid(proc.pid, 3)
         os.kill(victim, signal.SIGKILL)
         stderr = finish(proc, log)
@@ -120,8 +89,8 @@ def test_a_hung_agent_is_declared_dead_within_2_s_killed_and_replaced(tmp_path: 
     # replacement is in (the detection alone takes most of the 1 s lease).
     timeouts = ["--plan-timeout", "0.1", "--cmd-timeout", "0.3", "--stall-timeout", "60"]
     argv = launch_argv(out, "--samples", "40", "--iterations", "1", *timeouts)
-    with orchestrator(argv, log) as proc:
-        read_until(proc, "  iteration 0")
+    with running_logged(argv, log) as proc:
+        line_starting(proc, "  iteration 0")
         victim = agent_pid(proc.pid, 2)
         stopped = time.monotonic()
         os.kill(victim, signal.SIGSTOP)
@@ -154,7 +123,7 @@ def test_restarts_beyond_the_limit_fail_the_run_with_a_clear_message(tmp_path: P
     out, log = tmp_path / "run", tmp_path / "stderr"
     kills = ["--kill", "4@1:3", "--kill", "4@1:12", "--max-restarts", "1"]
     argv = launch_argv(out, "--samples", "30", "--iterations", "1", *kills, *TIMEOUTS)
-    with orchestrator(argv, log) as proc:
+    with running_logged(argv, log) as proc:
         proc.communicate(timeout=TIMEOUT)
         stderr = log.read_text()
         assert proc.returncode == 1, stderr
@@ -187,8 +156,8 @@ def test_a_killed_orchestrator_is_resumed_with_every_finished_iteration_intact(
 ) -> None:
     out, log = tmp_path / "run", tmp_path / "stderr"
     argv = launch_argv(out, "--samples", "30", "--iterations", "3", *TIMEOUTS)
-    with orchestrator(argv, log) as proc:
-        read_until(proc, "  iteration 1")
+    with running_logged(argv, log) as proc:
+        line_starting(proc, "  iteration 1")
         kids = [pid for pid, _ in children_of(proc.pid)]
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=TIMEOUT)
@@ -203,7 +172,7 @@ def test_a_killed_orchestrator_is_resumed_with_every_finished_iteration_intact(
 
     started = time.monotonic()
     resume = [*argv[:3], "resume", str(out), "--no-dashboard"]
-    with orchestrator(resume, tmp_path / "resume.stderr") as proc:
+    with running_logged(resume, tmp_path / "resume.stderr") as proc:
         stdout, _ = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == 0, (tmp_path / "resume.stderr").read_text()
         assert group_members(proc.pid) == []

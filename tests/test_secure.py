@@ -10,7 +10,6 @@ a wrong password, cannot connect."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -19,7 +18,6 @@ import stat
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -33,7 +31,9 @@ from netutil import (
     group_members,
     kill_group,
     launch_argv,
+    line_starting,
     relative_difference,
+    running_logged,
     short_scenario,
     summary,
 )
@@ -48,35 +48,6 @@ from orchestrator.zenoh_util import free_endpoint, zenoh_config
 
 TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 BLOCK = zenoh.CongestionControl.BLOCK
-
-
-@contextlib.contextmanager
-def launched(argv: list[str], log: Path) -> Iterator[subprocess.Popen]:
-    """`launch` in its own process group, killed with the group when the block ends."""
-    with log.open("w") as err:
-        proc = subprocess.Popen(
-            argv,
-            cwd=REPO,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=err,
-            text=True,
-            start_new_session=True,
-        )
-        try:
-            yield proc
-        finally:
-            kill_group(proc.pid)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.communicate(timeout=10)
-
-
-def line_starting(proc: subprocess.Popen, prefix: str) -> str:
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if line.startswith(prefix):
-            return line.strip()
-    raise AssertionError(f"launch ended before printing {prefix!r}: {proc.wait()}")
 
 
 def assert_reproduces_simulate(out: Path, samples: int, iterations: int) -> dict:
@@ -272,7 +243,7 @@ def test_a_rogue_on_an_open_router_changes_nothing(tmp_path: Path) -> None:
         endpoint=endpoint,
         run_id=run_id,
     )
-    with launched(argv, tmp_path / "stderr") as proc:
+    with running_logged(argv, tmp_path / "stderr") as proc:
         assert line_starting(proc, "router: ").startswith(f"router: {endpoint}")
         limits = wire.Limits(5, samples, 10, 2.0)
         states: queue.Queue[bytes] = queue.Queue()
@@ -416,7 +387,7 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
     argv = launch_argv(
         out, "--samples", str(samples), "--iterations", str(iterations), "--secure", *PATIENT
     )
-    with launched(argv, tmp_path / "stderr") as proc:
+    with running_logged(argv, tmp_path / "stderr") as proc:
         secure_dir = Path(line_starting(proc, "secure: ").rsplit(" in ", 1)[1])
         endpoint = line_starting(proc, "router: ").split()[1]
         assert secure_dir.parent == out / "secure"
@@ -523,7 +494,7 @@ def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash
     ]
     remote: list[subprocess.Popen] = []
     try:
-        with launched(argv, tmp_path / "stderr") as proc:
+        with running_logged(argv, tmp_path / "stderr") as proc:
             assert line_starting(proc, "router: ") == f"router: {endpoint} (run id lab)"
             for _ in range(1000):  # bounded: the children start right after that line
                 local = [c for c in children_of(proc.pid) if "-m agents" in c[1]]
