@@ -260,6 +260,7 @@ class Fleet:
         self._control: zenoh.Publisher | None = None
         self._phase = "start-up"
         self._sample_ms: list[float] = []
+        self.startup_s: float | None = None  # run() called → plant up and every agent joined
         self._running: tuple[IterationSpec, _Collector] | None = None
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
@@ -288,6 +289,7 @@ class Fleet:
             on_ready(self.endpoint)
             self._spawn()
             self._wait_until_up("start-up")
+            self.startup_s = time.perf_counter() - start
             schedule = Schedule(self.scenario, cfg.controller, cfg.iterations)
             while (spec := schedule.next(result.iterations)) is not None:
                 self._upcoming = spec.q

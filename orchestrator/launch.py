@@ -335,6 +335,7 @@ def run(args: argparse.Namespace) -> int:
         run_id=config.run_id,
         endpoint=fleet.endpoint,
         samples=scenario.samples,
+        startup_s=fleet.startup_s,
         sample_ms_p50=percentile(fleet.sample_ms, 50),
         sample_ms_p99=percentile(fleet.sample_ms, 99),
         messages_rejected={
