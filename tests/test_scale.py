@@ -5,10 +5,14 @@ within CI time; speed figures come from `python -m benchmarks.scale`, not from h
 
 from __future__ import annotations
 
+import json
+import math
+import sys
 from pathlib import Path
 
 from netutil import (
     PATIENT,
+    REPO,
     group_members,
     launch_argv,
     relative_difference,
@@ -63,3 +67,27 @@ def test_twenty_robots_over_zenoh_reproduce_simulate(tmp_path: Path) -> None:
     assert s["startup_s"] > 0
     with IterationStore(out / "memory.sqlite", readonly=True) as store:
         assert [it.phi for it in store.iterations()] == got
+
+
+def test_the_scale_benchmark_runs_and_writes_its_results(tmp_path: Path) -> None:
+    """benchmarks/scale.py's machinery on a tiny fleet: every figure is there and finite
+    (no figure is asserted: speed comes from running the benchmark itself)."""
+    sys.path.insert(0, str(REPO))
+    from benchmarks import scale
+
+    assert scale.main(["--robots", "3", "--samples", "10", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "scale_results.json").read_text())
+    (run,) = result["runs"]
+    assert run["ok"] and run["robots"] == 3 and run["agents_seen"] == 3
+    assert run["iterations_run"] > 1 and run["degradation"] == {}
+    for name in ("startup_s", "sample_ms_p50", "sample_ms_p99", "cpu_ms_per_robot_sample_all"):
+        assert math.isfinite(run[name]) and run[name] > 0, name
+    assert run["run_cpu_ms_per_robot_sample"]["agent"] > 0
+    assert run["agent_rss_mb_median"] > 0 and run["orchestrator_rss_mb"] > 0
+    scenario = scale_formation(short_scenario("lane-change", 10), 3)
+    assert run["messages_per_sample"]["published"] == 9
+    assert run["messages_per_sample"]["delivered"] == 12 + sum(
+        len(plan_sources(scenario, i)) for i in range(3)
+    )
+    assert (tmp_path / "scale.png").stat().st_size > 0
+    assert "| 3 |" in (tmp_path / "scale_results.md").read_text()
