@@ -462,6 +462,12 @@ def serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"python -m agents: error: --run-id: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    # The learning step imports scipy.optimize on first use (ildmpc/learning.py): about
+    # 0.3 s of CPU per agent. Done here, it is part of start-up; left to the first learning
+    # iteration, every agent of the fleet would import it at the same moment and stall the
+    # lockstep for about N × 0.3 s / cores (several seconds at N = 50 on two cores).
+    import scipy.optimize  # noqa: F401
+
     events = EventQueue()
     conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
     # The lease this client announces is how long the router waits for a sign of it: a
