@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, nargs="+", default=None, help="default 5 10 20 50")
     parser.add_argument("--samples", type=int, default=None, help="per iteration (default 50)")
     parser.add_argument("--iterations", type=int, default=1, help="learning iterations")
-    parser.add_argument("--poll", type=float, default=0.25, help="seconds between /proc reads")
+    parser.add_argument("--poll", type=float, default=0.05, help="seconds between /proc reads")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per launch")
     parser.add_argument("--quick", action="store_true", help="N = 5, 10, 20 samples; no files")
     parser.add_argument("--out", type=Path, default=None, help="directory (default benchmarks/)")
