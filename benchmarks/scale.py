@@ -231,6 +231,8 @@ def one_run(n: int, samples: int, iterations: int, poll: float, timeout: float) 
         "sample_ms_p99": s["sample_ms_p99"],
         "sample_ms_p50_per_robot": s["sample_ms_p50"] / n,
         "cpu_ms_per_robot_sample_all": cpu_all * 1e3 / robot_samples,
+        "cpu_all_user_s": after.ru_utime - before.ru_utime,
+        "cpu_all_sys_s": after.ru_stime - before.ru_stime,
         "run_cpu_ms_per_robot_sample": {
             role: cpu * 1e3 / robot_samples for role, cpu in run_cpu.items()
         },
@@ -264,6 +266,10 @@ def machine() -> dict[str, Any]:
         "commit": commit,
         "load_average_before": load,
     }
+
+
+def _sys_share(r: dict[str, Any]) -> float:
+    return r["cpu_all_sys_s"] / max(r["cpu_all_sys_s"] + r["cpu_all_user_s"], 1e-9)
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -304,7 +310,9 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             f"Run CPU per robot-sample (every process), N = {b['robots']} against N = "
             f"{a['robots']}: {ratio:.2f}×. Sample p50 per robot: "
-            f"{b['sample_ms_p50_per_robot'] / a['sample_ms_p50_per_robot']:.2f}×.",
+            f"{b['sample_ms_p50_per_robot'] / a['sample_ms_p50_per_robot']:.2f}×. Kernel "
+            f"share of all CPU: {_sys_share(a):.0%} at N = {a['robots']}, "
+            f"{_sys_share(b):.0%} at N = {b['robots']}.",
         ]
     return "\n".join(lines) + "\n"
 
