@@ -24,6 +24,7 @@ from ildmpc.memory import INITIAL, Iteration
 from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import simulate
+from ildmpc.summary import iteration_summary
 from orchestrator.options import add_scenario_options, default_out, scenario_from_args
 from orchestrator.simulate import (
     add_report_option,
@@ -45,7 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def describe(scenario: Scenario, it: Iteration) -> dict[str, Any]:
-    solve = np.concatenate([r.solve_ms for r in it.robots])
+    figures = iteration_summary(it)
     return {
         "phi_final": it.phi,
         "q": it.q,
@@ -53,9 +54,7 @@ def describe(scenario: Scenario, it: Iteration) -> dict[str, Any]:
         "phi_per_robot": [float(p) for p in it.phi_per_robot],
         "overshoot": [overshoot(r.x) for r in it.robots],
         "settling_time_s": [settling_time(r.x, scenario.dt) for r in it.robots],
-        "solve_ms_p50": float(np.percentile(solve, 50)),
-        "solve_ms_p99": float(np.percentile(solve, 99)),
-        "terminal_residual_max": float(max(r.terminal_residual.max() for r in it.robots)),
+        **{key: figures[key] for key in ("solve_ms_p50", "solve_ms_p99", "terminal_residual_max")},
     }
 
 

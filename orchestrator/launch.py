@@ -24,7 +24,7 @@ from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.cli import BadInput
 from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.options import add_scenario_options, default_out
+from orchestrator.options import add_scenario_options, default_out, non_negative_int
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
 from orchestrator.supervision import (
@@ -71,16 +71,6 @@ def _number(kind: str, low: float, high: float) -> Any:
     return parse
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}")
-    return value
-
-
 # The impairment options and the [radio] fields they set.
 _RADIO_FLAGS = {
     "latency": "latency_ms",
@@ -110,7 +100,9 @@ def add_radio_options(p: argparse.ArgumentParser) -> None:
         metavar="LEN",
         help="Gilbert–Elliott loss with this mean burst length (default: Bernoulli loss)",
     )
-    g.add_argument("--seed", type=_seed, metavar="S", help="the radio's seed (default 0)")
+    g.add_argument(
+        "--seed", type=non_negative_int, metavar="S", help="the radio's seed (default 0)"
+    )
     g.add_argument(
         "--impair",
         metavar="LINKS",

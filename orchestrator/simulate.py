@@ -17,7 +17,7 @@ from rich.table import Table
 from ildmpc.memory import Iteration
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult, simulate
-from ildmpc.summary import run_summary
+from ildmpc.summary import iteration_summary, run_summary
 from orchestrator.cli import BadInput
 from orchestrator.options import add_scenario_options, default_out, scenario_from_args
 from orchestrator.store import FILENAME, IterationStore, scenario_meta
@@ -95,10 +95,9 @@ def phi_table(iterations: list[Iteration], title: str) -> Table:
         table.add_column(col, justify="right")
     best = float("inf")
     for it in iterations:
-        summary_solve = sorted(float(v) for r in it.robots for v in r.solve_ms)
-        p50 = summary_solve[len(summary_solve) // 2]
+        figures = iteration_summary(it)  # the same figures summary.json holds
+        p50, residual = figures["solve_ms_p50"], figures["terminal_residual_max"]
         change = "" if best == float("inf") else f"{100 * (it.phi / best - 1):+.2f} %"
-        residual = max(float(r.terminal_residual.max()) for r in it.robots)
         table.add_row(
             str(it.q),
             it.kind,

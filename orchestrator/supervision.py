@@ -29,6 +29,7 @@ from typing import Any
 from ildmpc.wire import Keys
 from orchestrator.cli import BadInput
 from orchestrator.fleet import Fault, Fleet, FleetConfig
+from orchestrator.options import non_negative_int
 from orchestrator.secure import Deployment, read_deployment, write_deployment
 from orchestrator.zenoh_util import RunKeyError, read_key_file
 
@@ -53,16 +54,6 @@ def robot_list(text: str) -> list[int]:
     if not robots:
         raise argparse.ArgumentTypeError(f"must be robots like 2,5, got {text!r}")
     return robots
-
-
-def non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number ≥ 0, got {text!r}")
-    return value
 
 
 def add_supervision_options(p: argparse.ArgumentParser) -> None:
