@@ -163,6 +163,10 @@ class Restart:
     killed: bool  # a process was still there (hung) and was killed
     back_s: float | None = None  # seconds from detection until the new agent joined
     since_fault_s: float | None = None  # an injected fault (--kill, --hang) → detection
+    # The injected fault that caused it. `k` is where the death was *seen*: an agent killed
+    # at the first state of sample k may have sent its command for k already, so the
+    # plant can be one sample further on by then.
+    fault: Fault | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -173,6 +177,13 @@ class Restart:
             "killed": self.killed,
             "back_s": self.back_s,
             "detected_after_s": self.since_fault_s,
+            "fault": None
+            if self.fault is None
+            else {
+                "signal": signal.Signals(self.fault.signal).name,
+                "q": self.fault.q,
+                "k": self.fault.k,
+            },
         }
 
 
@@ -265,7 +276,8 @@ class Fleet:
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
         self._faults = list(config.faults)
-        self._fault_at: dict[int, float] = {}  # robot → when a fault was sent to its agent
+        # robot → the fault sent to its agent, and when
+        self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
         self._on_event: Callable[[str], None] = lambda text: None
 
@@ -529,7 +541,8 @@ class Fleet:
         restart = Restart(child.robot, q, self._sample if running else None, how, detected, killed)
         fault_at = self._fault_at.pop(child.robot, None)
         if fault_at is not None:
-            restart.since_fault_s = detected - fault_at
+            restart.fault = fault_at[0]
+            restart.since_fault_s = detected - fault_at[1]
         self.restarts.append(restart)
         if child.proc is None:  # remote: its host restarts it; it joins again when back
             replacement = Child(child.name, child.token, None, child.robot, child.generation + 1)
@@ -672,7 +685,7 @@ class Fleet:
             log.info("fault: %s (pid %d)", fault, child.proc.pid)
             self._on_event(f"fault: {fault}")
             with suppress(ProcessLookupError):
-                self._fault_at[fault.robot] = time.monotonic()
+                self._fault_at[fault.robot] = (fault, time.monotonic())
                 os.kill(child.proc.pid, fault.signal)
 
     def _on_state(self, col: _Collector, q: int, key: str, payload: bytes) -> int | None:

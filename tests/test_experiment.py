@@ -120,7 +120,10 @@ def test_a_kill_in_the_sweep_is_a_launch_with_an_agent_killed_and_restarted(
     command = (tmp_path / "out" / "cases" / "001" / "command.txt").read_text()
     assert "--kill 2@1:5" in command
     summary = json.loads((tmp_path / "out" / "cases" / "001" / "run" / "summary.json").read_text())
-    assert [(r["robot"], r["q"], r["k"]) for r in summary["restarts"]] == [(2, 1, 5)]
+    (restart,) = summary["restarts"]
+    assert restart["fault"] == {"signal": "SIGKILL", "q": 1, "k": 5}
+    # Seen at sample 5, or at 6 when the agent's command for 5 was out before the signal.
+    assert (restart["robot"], restart["q"]) == (2, 1) and restart["k"] in (5, 6)
 
 
 @pytest.mark.parametrize(
