@@ -132,6 +132,7 @@ class Agent:
         self.used: dict[int, NeighbourPlan] = dict(self.defaults)  # the plan last used
         self.deadline: Deadline | None = None
         self.done = False
+        self.orchestrator_seen = False
         self.status = EXIT_OK
         self.busy_s = 0.0  # wall time in step(), solves included
         self.solve_s = 0.0
@@ -155,9 +156,25 @@ class Agent:
             self._on_control(event[1], event[2])
         elif tag == "tick":
             self._on_tick(event[1], event[2])
-        elif tag == "alive" and not event[2]:
-            log.error("agent %d: the orchestrator is gone; stopping", self.robot + 1)
-            self.done, self.status = True, EXIT_FAILURE
+        elif tag == "alive":
+            if event[2]:
+                self.orchestrator_seen = True
+            else:
+                log.error("agent %d: the orchestrator is gone; stopping", self.robot + 1)
+                self.done, self.status = True, EXIT_FAILURE
+
+    def await_orchestrator(self, events: EventQueue, timeout: float) -> bool:
+        """Wait (handling what comes meanwhile) until the orchestrator's liveliness token is
+        seen: it is declared after its join queryable, so a join asked before it would find
+        no one to answer — as for an agent that started together with the orchestrator, or
+        before it. False after `timeout` seconds without it."""
+        deadline = time.monotonic() + timeout
+        while not self.orchestrator_seen and not self.done:
+            event = events.get(deadline - time.monotonic())
+            if event is None:
+                return False
+            self.handle(event)
+        return self.orchestrator_seen
 
     def _on_state(self, key: str, payload: bytes) -> None:
         try:
@@ -436,6 +453,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--memory-timeout", type=float, default=5.0, help="seconds per memory query")
     p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for the orchestrator's router and run to be there: an agent "
+        "may start first (default 60)",
+    )
+    p.add_argument(
         "--lease",
         type=int,
         default=1000,
@@ -445,6 +469,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--relay", action="store_true", help="take plans from the radio relay")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
+
+
+def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.Session | None:
+    """A client session, retried every 0.2 s for up to `timeout` seconds: a client whose
+    router is not listening yet fails at open (an agent's host may boot first)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                log.debug("cannot connect to %s: %s", endpoint, exc)
+                return None
+            time.sleep(0.2)
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -480,10 +518,14 @@ def serve(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     conf.insert_json5("transport/link/tx/lease", str(args.lease))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        log.error("agent %d: cannot connect to %s: %s", args.robot, args.connect, exc)
+    session = open_when_there(conf, args.connect, args.join_timeout)
+    if session is None:
+        log.error(
+            "agent %d: cannot connect to %s within %g s (--join-timeout)",
+            args.robot,
+            args.connect,
+            args.join_timeout,
+        )
         return EXIT_FAILURE
     with session:
         agent = Agent(
@@ -510,6 +552,11 @@ def serve(args: argparse.Namespace) -> int:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
+            if not agent.await_orchestrator(events, args.join_timeout):
+                raise AgentError(
+                    f"agent {args.robot}: no orchestrator of run {keys.run_id} within "
+                    f"{args.join_timeout:g} s (--join-timeout)"
+                )
             if not agent.join():
                 raise AgentError(f"agent {args.robot}: the orchestrator never answered its join")
             while not agent.done:

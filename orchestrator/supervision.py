@@ -12,8 +12,9 @@
   (orchestrator/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
 - `--deployment DIR`: a locked-down deployment written by `python -m orchestrator.secure`
   (router config, credentials, run key, run id) — the multi-host setup of deploy/README.md;
-- `--remote ROBOTS`: robots whose agents run on other hosts (deploy/README.md): not
-  started here; the run waits for them to join, and for a dead one to come back.
+- `--remote-agents ROBOTS` (or `--remote`): robots whose agents run on other hosts
+  (deploy/README.md): not started here; the run waits for them to join, and for a dead one
+  to come back.
 
 Also what `resume` needs: the launch options as run metadata (`launch_options`).
 """
@@ -97,7 +98,9 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
         "credentials, run key and run id",
     )
     g.add_argument(
+        "--remote-agents",
         "--remote",
+        dest="remote",
         type=robot_list,
         default=[],
         metavar="ROBOTS",
@@ -128,10 +131,10 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
         raise BadInput("--secure writes its own router config: leave out --zenoh-config")
     for robot in args.remote:
         if not 1 <= robot <= n:
-            raise BadInput(f"--remote: robot {robot} is not one of 1 … {n}")
+            raise BadInput(f"--remote-agents: robot {robot} is not one of 1 … {n}")
     if args.remote and args.secure:
         raise BadInput(
-            "--remote with --secure: remote agents need their credentials before the run; "
+            "--remote-agents with --secure: remote agents need their credentials before the run; "
             "write one with python -m orchestrator.secure and give --deployment"
         )
     if args.deployment is not None:

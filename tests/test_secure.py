@@ -10,6 +10,7 @@ a wrong password, cannot connect."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -435,6 +436,41 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
 # --------------------------------------------------------------------------- other hosts
 
 
+def remote_robot5(
+    tmp_path: Path, out: Path, samples: int, iterations: int
+) -> tuple[list[str], list[str]]:
+    """A deployment from `python -m orchestrator.secure` (run id `lab`); the orchestrator's
+    argv on it with robot 5 on another host, and robot 5's agent's argv."""
+    deployment = tmp_path / "lab"
+    python = launch_argv(tmp_path)[0]
+    scenario = ["--scenario", "lane-change", "--samples", str(samples)]
+    made = subprocess.run(
+        [python, "-m", "orchestrator.secure", *scenario, "--run-id", "lab",
+         "--out", str(deployment)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    endpoint = free_endpoint()
+    argv = [
+        *launch_argv(out, "--iterations", str(iterations), *PATIENT, endpoint=endpoint),
+        *scenario,
+        "--deployment",
+        str(deployment),
+        "--remote-agents",
+        "5",
+    ]
+    argv.remove("--run-id")
+    argv.remove("t")  # the deployment's run id
+    robot5 = [
+        python, "-m", "agents", "--robot", "5", "--connect", endpoint, "--run-id", "lab",
+        *scenario,
+        "--zenoh-config", str(deployment / "robot5.json5"),
+        "--key-file", str(deployment / "run.key"),
+        "--plan-timeout", "30",
+    ]  # fmt: skip
+    return argv, robot5
+
+
 def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash(
     tmp_path: Path,
 ) -> None:
@@ -442,60 +478,13 @@ def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash
     the orchestrator on it with robot 5 remote, and robot 5's agent started by hand with its
     credentials and the key file — killed mid-run and started again, as its host's service
     manager would."""
-    samples, iterations, deployment = 20, 1, tmp_path / "lab"
-    python = launch_argv(tmp_path)[0]
-    scenario = ["--scenario", "lane-change", "--samples", str(samples)]
-    made = subprocess.run(
-        [
-            python,
-            "-m",
-            "orchestrator.secure",
-            *scenario,
-            "--run-id",
-            "lab",
-            "--out",
-            str(deployment),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert made.returncode == 0, made.stderr
-    endpoint = free_endpoint()
+    samples, iterations = 20, 1
     out = tmp_path / "run"
-    argv = [
-        *launch_argv(out, "--iterations", str(iterations), *PATIENT, endpoint=endpoint),
-        *scenario,
-        "--deployment",
-        str(deployment),
-        "--remote",
-        "5",
-    ]
-    argv.remove("--run-id")
-    argv.remove("t")  # the deployment's run id
-    robot5 = [
-        python,
-        "-m",
-        "agents",
-        "--robot",
-        "5",
-        "--connect",
-        endpoint,
-        "--run-id",
-        "lab",
-        *scenario,
-        "--zenoh-config",
-        str(deployment / "robot5.json5"),
-        "--key-file",
-        str(deployment / "run.key"),
-        "--plan-timeout",
-        "30",
-    ]
+    argv, robot5 = remote_robot5(tmp_path, out, samples, iterations)
     remote: list[subprocess.Popen] = []
     try:
         with running_logged(argv, tmp_path / "stderr") as proc:
-            assert line_starting(proc, "router: ") == f"router: {endpoint} (run id lab)"
+            assert line_starting(proc, "router: ").startswith("router: tcp/127.0.0.1:")
             for _ in range(1000):  # bounded: the children start right after that line
                 local = [c for c in children_of(proc.pid) if "-m agents" in c[1]]
                 if len(local) == 4:
@@ -521,6 +510,30 @@ def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash
     assert len(s["iterations"]) == 3 and all(math.isfinite(it["phi"]) for it in s["iterations"])
     (restart,) = s["restarts"]
     assert restart["robot"] == 5 and not restart["killed"] and restart["back_s"] is not None
+
+
+def test_a_robot_host_that_boots_before_the_orchestrator_waits_for_it(tmp_path: Path) -> None:
+    """An agent started before its router listens retries the connection, then waits for
+    the orchestrator's liveliness before it asks to join (--join-timeout bounds both)."""
+    out = tmp_path / "run"
+    argv, robot5 = remote_robot5(tmp_path, out, samples=20, iterations=1)
+    agent = subprocess.Popen(
+        robot5, cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):  # no router yet: it must not give up
+            agent.wait(timeout=1.0)
+        with running_logged(argv, tmp_path / "stderr") as proc:
+            proc.communicate(timeout=TIMEOUT)
+            assert proc.returncode == 0, (tmp_path / "stderr").read_text()
+        _, agent_err = agent.communicate(timeout=TIMEOUT)
+        assert agent.returncode == 0, agent_err  # it left at the run's stop
+    finally:
+        kill_group(agent.pid)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            agent.communicate(timeout=10)
+    s = summary(out)
+    assert len(s["iterations"]) == 3 and s["restarts"] == []
 
 
 def test_the_example_router_config_is_what_the_generator_writes() -> None:
