@@ -84,7 +84,7 @@ class RobotController(ABC):
         self.listens_to = tuple(sorted({j for j, _ in self.coupling}))
         self.u_max = scenario.u_max
         self._problems: dict[int, Any] = {}
-        self._predictions: dict[int, Prediction] = {}
+        self._rollouts: dict[int, _Rollout] = {}
         self._last_plan: FloatArray | None = None
         self._warned: set[str] = set()
 
@@ -119,13 +119,13 @@ class RobotController(ABC):
         u_plan = raw.u_plan
         status = raw.status
         usable = status.startswith(SOLVED)  # "solved" or "solved inaccurate"
-        if usable and not np.all(np.isfinite(u_plan)):
+        if usable and not np.isfinite(u_plan).all():
             status, usable = "non-finite solution", False
         if not usable:
             u_plan = self._fallback_plan(k, n_h)
             self._warn_once(status)
         # The solvers meet the bounds to their tolerance; the plant gets them exactly.
-        u_plan = np.clip(u_plan, -self.u_max, self.u_max)
+        u_plan = np.minimum(np.maximum(u_plan, -self.u_max), self.u_max)
         x_plan, rho_plan = self._rollout(k, x, rho, u_plan)
         self._last_plan = u_plan
         return SolveResult(
@@ -157,18 +157,18 @@ class RobotController(ABC):
         """Predicted states and path parameters along u_plan, with the controller's model
         (condensed: one product, not a loop of N model steps)."""
         n_h = len(u_plan)
-        pred = self._predictions.get(n_h)
-        if pred is None:
-            pred = self._predictions[n_h] = Prediction.build(self.model, n_h)
+        r = self._rollouts.get(n_h)
+        if r is None:
+            r = self._rollouts[n_h] = _Rollout.build(self.model, n_h)
         u = u_plan.ravel()
+        data = np.concatenate((x, u, self.prediction_offsets(k, n_h)))
         xs = np.empty((n_h + 1, 3))
         xs[0] = x
-        xs[1:] = (pred.F @ x + pred.G @ u + pred.E @ self.prediction_offsets(k, n_h)).reshape(
-            n_h, 3
-        )
+        xs[1:] = (r.state @ data).reshape(n_h, 3)
         rhos = np.empty(n_h + 1)
         rhos[0] = rho
-        rhos[1:] = rho + pred.L @ u + np.arange(1, n_h + 1) * self.model.rho_rate
+        rhos[1:] = rho + r.rho @ u
+        rhos[1:] += r.rho_steps
         return xs, rhos
 
     def prediction_offsets(self, k: int, n_h: int) -> FloatArray:
@@ -196,3 +196,19 @@ class RobotController(ABC):
             log.warning(
                 "robot %d (%s): solve %s; using the shifted plan", self.robot + 1, self.name, status
             )
+
+
+@dataclass(frozen=True)
+class _Rollout:
+    """A plan's predicted states as one product: [X(1); …; X(N)] = [F G E] [X(0); U; e]."""
+
+    state: FloatArray  # [F G E], (3N, 3 + 2N + 3N)
+    rho: FloatArray  # L
+    rho_steps: FloatArray  # t · rate, t = 1 … N
+
+    @classmethod
+    def build(cls, model: LinearModel, n_h: int) -> _Rollout:
+        pred = Prediction.build(model, n_h)
+        return cls(
+            np.hstack([pred.F, pred.G, pred.E]), pred.L, np.arange(1, n_h + 1) * model.rho_rate
+        )

@@ -89,14 +89,21 @@ class ILDMPCController(RobotController):
     def candidate(self, k: int, n_h: int) -> FloatArray:
         """Learning MPC's candidate: the last plan shifted, closed with the best stored
         iteration's input, which carries the state from X*(k+N−1) to X*(k+N)."""
-        best = self.safe_set[0]
-        if k == 0 or self._last_plan is None:
-            return best.u[k : k + n_h].copy()
-        tail = self._last_plan[1:]
-        missing = n_h - len(tail)
-        if missing > 0:
-            tail = np.vstack([tail, best.u[k + n_h - missing : k + n_h]])
-        return tail[:n_h]
+        out = np.empty((n_h, 2))
+        self._candidate_into(out.ravel(), k, n_h)
+        return out
+
+    def _candidate_into(self, out: FloatArray, k: int, n_h: int) -> None:
+        """`candidate(k, n_h)`, flat, written into `out` (the solve's hot path)."""
+        best_u = self.safe_set[0].u
+        last = self._last_plan
+        if k == 0 or last is None:
+            out[:] = best_u[k : k + n_h].ravel()
+            return
+        kept = min(len(last) - 1, n_h)  # rows of the last plan still ahead
+        out[: 2 * kept] = last[1 : kept + 1].ravel()
+        if kept < n_h:
+            out[2 * kept :] = best_u[k + kept : k + n_h].ravel()
 
     def _fallback_plan(self, k: int, n_h: int) -> FloatArray:
         return self.candidate(k, n_h)
@@ -151,9 +158,11 @@ class ILDMPCController(RobotController):
         affine[n_u : n_u + 3, :3] = pred.F[3 * (n_h - 1) :]
         affine[n_u : n_u + 3, 3 : 3 + n_e] = pred.E[3 * (n_h - 1) :]
         affine[n_u + 3, -1] = 1.0
+        # Tighter than DMPC's: the stiff terminal weight turns residuals into input error.
+        qp = DenseQP(p, a, lower, upper, tolerance=1e-7)
+        cand = np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)])
         return _Horizon(
-            # Tighter than DMPC's: the stiff terminal weight turns residuals into input error.
-            qp=DenseQP(p, a, lower, upper, tolerance=1e-7),
+            qp=qp,
             p=p,
             gt=gt,
             affine=affine,
@@ -161,7 +170,18 @@ class ILDMPCController(RobotController):
             first=first,
             delta_idx=delta_idx,
             q=np.zeros(n_z),
-            cand=np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)]),
+            cand=cand,
+            n_u=n_u,
+            n_l=n_l,
+            offsets=slice(3, 3 + n_e),
+            residuals=slice(3 + n_e, 3 + n_e + n_r),
+            v=np.zeros(affine.shape[1]),
+            w=np.zeros(affine.shape[0]),
+            ct=np.zeros(TERMINAL),
+            terminal_lower=qp.lower[first:],
+            terminal_upper=qp.upper[first:],
+            cand_u=cand[:n_u],
+            cand_slack=cand[n_u + n_l :],
         )
 
     def _solve(
@@ -173,29 +193,36 @@ class ILDMPCController(RobotController):
         rho: float,
         targets: FloatArray,
     ) -> RawSolution:
+        # A few dozen small array operations around a ~20 µs solve: each one is written
+        # into the horizon's own buffers (no temporaries, no concatenations), which keeps
+        # the Python around the solver below the solver's own time.
         h = problem
-        n_u, n_l = 2 * n_h, len(self.safe_set)
+        n_u, n_l = h.n_u, h.n_l
         end = k + n_h
-        free_rho = rho + h.rho_steps
-        v = np.concatenate(
-            (
-                x,
-                self.offsets[k:end].ravel(),
-                self.n_coupling * free_rho[:-1] - targets[1:n_h],
-                free_rho[-1:],
-            )
-        )
-        w = h.affine @ v
+        v = h.v
+        v[:3] = x
+        v[h.offsets] = self.offsets[k:end].ravel()
+        residual = v[h.residuals]
+        np.multiply(h.rho_steps[:-1], self.n_coupling, out=residual)
+        residual += self.n_coupling * rho
+        residual -= targets[1:n_h]
+        v[-1] = rho + h.rho_steps[-1]
+        w = h.w
+        np.dot(h.affine, v, out=w)
         q, cand = h.q, h.cand
         q[:n_u] = w[:n_u]
         q[n_u : n_u + n_l] = self.terminal_costs[:, end]
         # The input-free prediction's end, relative to the best stored terminal point.
-        ct = w[n_u:] - self.best_point[end]
-        h.qp.lower[h.first :] = h.qp.upper[h.first :] = -ct
+        ct = h.ct
+        np.subtract(w[n_u:], self.best_point[end], out=ct)
+        np.negative(ct, out=h.terminal_lower)
+        h.terminal_upper[:] = h.terminal_lower
         # Learning MPC's candidate as a point of this QP (μ = best iteration, s its slack):
         # the solver starts from it, and its proposal is priced against it below.
-        cand[:n_u] = self.candidate(k, n_h).ravel()
-        cand[n_u + n_l :] = h.gt @ cand[:n_u] + ct
+        self._candidate_into(h.cand_u, k, n_h)
+        slack = h.cand_slack
+        np.dot(h.gt, h.cand_u, out=slack)
+        slack += ct
         if n_l > 1:
             delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
             z, status = h.qp.solve(
@@ -215,13 +242,15 @@ class ILDMPCController(RobotController):
         # cost of the combined plans cannot exceed that of the candidates (convexity), and a
         # proposal that is no better than the candidate (solver tolerance) is not taken.
         d = z - cand
-        if d @ (h.p @ (cand + 0.5 * d) + q) > 0.0:  # J(z) − J(candidate)
-            d[:] = 0.0
-        z = cand + self.step * d
+        mid = cand + 0.5 * d
+        if d @ (h.p @ mid + q) > 0.0:  # J(z) − J(candidate)
+            z = cand.copy()
+        else:
+            z = np.add(cand, d, out=d) if self.step == 1.0 else cand + self.step * d
         # z satisfies the terminal rows (both points do, and they are linear), so its
         # slack entries are the terminal residual.
-        residual = float(np.max(np.abs(z[n_u + n_l :])))
-        return RawSolution(z[:n_u].reshape(n_h, 2), status, residual)
+        residual_end = float(np.abs(z[n_u + n_l :]).max())
+        return RawSolution(z[:n_u].reshape(n_h, 2), status, residual_end)
 
 
 @dataclass(frozen=True)
@@ -237,3 +266,15 @@ class _Horizon:
     delta_idx: NDArray[np.int64]
     q: FloatArray  # the linear cost, refilled every sample
     cand: FloatArray  # the candidate point, refilled every sample (μ fixed at the best)
+    n_u: int  # inputs: z = [U (n_u), μ (n_l), s (4)]
+    n_l: int
+    offsets: slice  # where the learned offsets sit in v
+    residuals: slice  # where the coupling residuals sit in v
+    # Buffers refilled every sample, and views of the solver's bounds and of `cand`.
+    v: FloatArray
+    w: FloatArray
+    ct: FloatArray
+    terminal_lower: FloatArray
+    terminal_upper: FloatArray
+    cand_u: FloatArray
+    cand_slack: FloatArray
