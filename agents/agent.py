@@ -277,6 +277,7 @@ class Agent:
         self.joined = None if joined_at is None else (spec.q, joined_at)
         self.used = dict(self.defaults)
         self.own.reset()
+        self.own.follow(controller)
         s = self.state
         if s is not None and s.q == spec.q:  # its state came before the start
             self.own.observe(s.k, s.x, s.rho)

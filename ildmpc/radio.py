@@ -32,7 +32,7 @@ import heapq
 import itertools
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +43,7 @@ from ildmpc.model import nominal_model
 from ildmpc.scenario import Scenario, ScenarioError
 
 if TYPE_CHECKING:
+    from ildmpc.controllers import RobotController
     from ildmpc.simulate import RunResult
 
 FloatArray = NDArray[np.float64]
@@ -484,15 +485,25 @@ class Medium:
 class OwnState:
     """What robot i acts on when its state for sample k has not reached it: the newest
     state it did receive (at the start of an iteration, its known initial state), rolled
-    forward with its nominal model and the inputs it commanded since. It cannot know
-    whether the plant held a command, nor the disturbance; that is the price of the loss."""
+    forward with the inputs it commanded since — by its controller's own one-step
+    prediction once one is given (`follow`: ILDMPC's identified model and learned offsets,
+    which are exact when λ is identified exactly and the disturbance repeats), else by its
+    nominal model. It cannot know whether the plant held a command; that is the price of
+    the loss."""
 
     def __init__(self, scenario: Scenario, robot: int) -> None:
         spec = scenario.robots[robot]
         self.model = nominal_model(spec, scenario.dt)
+        self._step: Callable[[int, FloatArray, float, FloatArray], tuple[FloatArray, float]] = (
+            lambda _k, x, rho, u: self.model.step(x, rho, u)
+        )
         self.x0 = np.asarray(spec.x0, dtype=float)
         self.rho0 = float(spec.rho0)
         self.reset()
+
+    def follow(self, controller: RobotController) -> None:
+        """Predict with `controller.predict_step` (the iteration's controller)."""
+        self._step = controller.predict_step
 
     def reset(self) -> None:
         self.k, self.x, self.rho = 0, self.x0.copy(), self.rho0
@@ -510,7 +521,7 @@ class OwnState:
         """X_i(k), ρ_i(k) predicted from the newest state known at or before k."""
         x, rho = self.x.copy(), self.rho
         for t in range(self.k, k):
-            x, rho = self.model.step(x, rho, self.inputs.get(t, np.zeros(2)))
+            x, rho = self._step(t, x, rho, self.inputs.get(t, np.zeros(2)))
         return x, rho
 
 
@@ -555,6 +566,8 @@ def simulate_radio(
     while (spec := schedule.next(result.iterations)) is not None:
         q = spec.q
         ctrls = [make_controller(scenario, i, spec, learners[i]) for i in range(n)]
+        for o, c in zip(own, ctrls, strict=True):
+            o.follow(c)
         plant.reset()
         for c in ctrls:
             c.reset()

@@ -293,6 +293,41 @@ def test_own_state_rolls_the_newest_state_forward_with_the_commanded_inputs() ->
     assert own.k == 0 and own.inputs == {}
 
 
+def test_own_state_following_ildmpc_predicts_the_uncertain_disturbed_plant_exactly() -> None:
+    """ILDMPC's identified model and learned one-step offsets reproduce the true plant
+    (λ = (−0.3, 0.5) and the disturbance) along any inputs: a robot whose state is late
+    predicts it right. The nominal model, which DMPC iterations use, does not."""
+    from ildmpc.controllers import make_controller
+    from ildmpc.iteration import IterationSpec
+    from ildmpc.learning import RobotLearner
+    from ildmpc.memory import LEARNING
+    from ildmpc.model import Plant
+
+    scenario = short_scenario("lane-change", 40)
+    history = simulate(scenario, "ildmpc", 1)
+    robot = 1
+    learner = RobotLearner(scenario, robot)
+    for it in history.iterations:
+        learner.remember(it.robot_memory(robot))
+    spec = IterationSpec(len(history.iterations), LEARNING, "ildmpc")
+    controller = make_controller(scenario, robot, spec, learner)
+    following, nominal = OwnState(scenario, robot), OwnState(scenario, robot)
+    following.follow(controller)
+    plant = Plant(scenario)
+    plant.reset()
+    rng = np.random.default_rng(3)
+    steps = 25
+    for k in range(steps):  # inputs of no iteration: the offsets are not a replay
+        u = rng.uniform(-0.5, 0.5, size=(scenario.n, 2)) * scenario.u_max
+        following.commanded(k, u[robot])
+        nominal.commanded(k, u[robot])
+        plant.step(k, u)
+    x, rho = following.estimate(steps)
+    np.testing.assert_allclose(x, plant.x[robot], rtol=0, atol=1e-9)
+    assert rho == pytest.approx(float(plant.rho[robot]), abs=1e-9)
+    assert np.max(np.abs(nominal.estimate(steps)[0] - plant.x[robot])) > 1e-3
+
+
 # --------------------------------------------------------------------------- real runs
 
 TIMEOUT = 240  # bounds a broken run; never asserted

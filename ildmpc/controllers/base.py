@@ -175,6 +175,15 @@ class RobotController(ABC):
         """Learned additive terms of the prediction model for samples k … k+N−1, flat."""
         return np.zeros(3 * n_h)
 
+    def predict_step(
+        self, k: int, x: FloatArray, rho: float, u: FloatArray
+    ) -> tuple[FloatArray, float]:
+        """X(k+1), ρ(k+1) as this controller predicts them: its model (ILDMPC: the
+        identified λ) and its learned offset of sample k (ILDMPC: the best iteration's
+        one-step error). What a robot acts on when its own state for k+1 is missing."""
+        x_next, rho_next = self.model.step(x, rho, u)
+        return x_next + self.prediction_offsets(k, 1), rho_next
+
     # ------------------------------------------------------------------ helpers
 
     def initial_plan(self) -> NeighbourPlan:
