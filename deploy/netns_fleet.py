@@ -123,20 +123,7 @@ class Lan:
         for h, host in enumerate(self.hosts, start=1):
             # Made inside the namespaces: no interface ever appears in this machine's stack.
             port = f"port{h}"
-            ip(
-                "link",
-                "add",
-                "eth0",
-                "netns",
-                host.name,
-                "type",
-                "veth",
-                "peer",
-                "name",
-                port,
-                "netns",
-                hub,
-            )
+            ip(*f"link add eth0 netns {host.name} type veth peer name {port} netns {hub}".split())
             ip("-n", hub, "link", "set", port, "master", "br0")
             ip("-n", hub, "link", "set", port, "up")
             ip("-n", host.name, "addr", "add", f"{host.address}/24", "dev", "eth0")
@@ -200,17 +187,10 @@ class Processes:
 
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
-    argv = ["--scenario", args.scenario]
-    if Path(args.scenario).exists():
-        argv[1] = str(Path(args.scenario).resolve())  # the hosts' processes share no cwd rule
-    for flag in ("robots", "samples"):
-        if getattr(args, flag) is not None:
-            argv += [f"--{flag}", str(getattr(args, flag))]
-    if args.graph is not None:
-        argv += ["--graph", args.graph, "--graph-seed", str(args.graph_seed)]
-    if args.nominal:
-        argv.append("--nominal")
-    return argv
+    """The options that make every process build exactly this scenario (launch's rule)."""
+    from orchestrator.zenoh_util import child_scenario_argv
+
+    return child_scenario_argv(args)
 
 
 def check_scenario(args: argparse.Namespace) -> int:
@@ -242,61 +222,28 @@ def run_across(args: argparse.Namespace, lan: Lan, procs: Processes, out: Path) 
     """The fleet across the namespaces; returns the run directory."""
     scenario = scenario_argv(args)
     deployment, run = out / "deployment", out / "netns"
+    secure = python("-m", "orchestrator.secure", *scenario, "--run-id", lan.tag)
     subprocess.run(
-        python(
-            "-m", "orchestrator.secure", *scenario, "--run-id", lan.tag, "--out", str(deployment)
-        ),
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=REPO,
+        [*secure, "--out", str(deployment)], check=True, capture_output=True, text=True, cwd=REPO
     )
     robots = ",".join(str(r) for h in lan.hosts for r in h.robots)
     endpoint = f"tcp/{HUB_ADDRESS}:{PORT}"
+    launch = python("-m", "orchestrator", "launch", *scenario, *launch_options(args))
+    launch += ["--deployment", str(deployment), "--listen", endpoint]
+    launch += ["--remote-agents", robots, "--out", str(run), "--no-dashboard"]
     orchestrator = procs.start(
-        "orchestrator",
-        lan.hub.name,
-        python(
-            "-m",
-            "orchestrator",
-            "launch",
-            *scenario,
-            *launch_options(args),
-            "--deployment",
-            str(deployment),
-            "--listen",
-            endpoint,
-            "--remote-agents",
-            robots,
-            "--out",
-            str(run),
-            "--no-dashboard",
-        ),
-        out / "logs" / "orchestrator.log",
+        "orchestrator", lan.hub.name, launch, out / "logs" / "orchestrator.log"
     )
     lan.hub.pids["orchestrator"] = orchestrator.pid
     agents = []
     for host in lan.hosts:
         for robot in host.robots:
+            argv = python("-m", "agents", "--robot", str(robot), "--connect", endpoint)
+            argv += ["--run-id", lan.tag, *scenario]
+            argv += ["--zenoh-config", str(deployment / f"robot{robot}.json5")]
+            argv += ["--key-file", str(deployment / "run.key")]
             agent = procs.start(
-                f"agent {robot}",
-                host.name,
-                python(
-                    "-m",
-                    "agents",
-                    "--robot",
-                    str(robot),
-                    "--connect",
-                    endpoint,
-                    "--run-id",
-                    lan.tag,
-                    *scenario,
-                    "--zenoh-config",
-                    str(deployment / f"robot{robot}.json5"),
-                    "--key-file",
-                    str(deployment / "run.key"),
-                ),
-                out / "logs" / f"agent{robot}.log",
+                f"agent {robot}", host.name, argv, out / "logs" / f"agent{robot}.log"
             )
             host.pids[f"agent {robot}"] = agent.pid
             agents.append((robot, agent))
@@ -317,25 +264,10 @@ def run_across(args: argparse.Namespace, lan: Lan, procs: Processes, out: Path) 
 def run_one_host(args: argparse.Namespace, lan: Lan, procs: Processes, out: Path) -> Path:
     """The same fleet with every process in the hub, over its loopback."""
     run = out / "one-host"
-    proc = procs.start(
-        "one-host orchestrator",
-        lan.hub.name,
-        python(
-            "-m",
-            "orchestrator",
-            "launch",
-            *scenario_argv(args),
-            *launch_options(args),
-            "--listen",
-            f"tcp/127.0.0.1:{PORT}",
-            "--run-id",
-            f"{lan.tag}-one",
-            "--out",
-            str(run),
-            "--no-dashboard",
-        ),
-        out / "logs" / "one-host.log",
-    )
+    launch = python("-m", "orchestrator", "launch", *scenario_argv(args), *launch_options(args))
+    launch += ["--listen", f"tcp/127.0.0.1:{PORT}", "--run-id", f"{lan.tag}-one"]
+    launch += ["--out", str(run), "--no-dashboard"]
+    proc = procs.start("one-host orchestrator", lan.hub.name, launch, out / "logs" / "one-host.log")
     code = wait_for(proc, "the one-host run", args.timeout)
     if code != 0:
         raise RuntimeError(f"the one-host run exited with {code}: see {out}/logs/one-host.log")

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from netutil import REPO, group_members, kill_group
+from netutil import REPO, group_members, running
 
 SCRIPT = REPO / "deploy" / "netns_fleet.py"
 NO_NAMESPACES = 77
@@ -24,21 +24,8 @@ def namespaces() -> list[str]:
 
 
 def run_script(*args: str) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.Popen(
-        [sys.executable, str(SCRIPT), *args],
-        cwd=REPO,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with running([sys.executable, str(SCRIPT), *args]) as proc:  # killed with its group
         stdout, stderr = proc.communicate(timeout=TIMEOUT)
-    finally:
-        kill_group(proc.pid)  # whatever happened, nothing of it outlives the test
-        if proc.poll() is None:
-            proc.communicate()
     assert group_members(proc.pid) == []
     return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
