@@ -38,8 +38,8 @@ from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
-from ildmpc.plans import NeighbourPlan, predict
-from ildmpc.radio import OwnState
+from ildmpc.plans import NeighbourPlan
+from ildmpc.radio import OwnState, decide
 from ildmpc.scenario import Scenario
 from ildmpc.wire import (
     STALE,
@@ -101,12 +101,15 @@ class Agent:
         plan_timeout: float,
         memory_timeout: float,
         relay: bool = False,
+        command_delays: Sequence[int] = (),
     ) -> None:
         self.scenario = scenario
         self.robot = robot
         self.keys = keys
         self.session = session
-        self.limits = Limits.of(scenario)
+        self.limits = Limits.of(scenario, command_delays)
+        # The command delay d this robot plans for: what it sends at k is for k + d.
+        self.delay = self.limits.delay(robot)
         self.plan_timeout = plan_timeout
         self.memory_timeout = memory_timeout
         self.sources = plan_sources(scenario, robot)  # every robot whose plans we take
@@ -401,25 +404,26 @@ class Agent:
         return self.joined is not None and order <= self.joined
 
     def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
-        """Solve sample k from state (x, ρ) and publish the plan and the command."""
+        """Decide at sample k from state (x, ρ) — for k + d with a command delay d — and
+        publish the plan and the command."""
         c = self.controller
         assert c is not None
         t0 = time.perf_counter()
         self._take_plans(k)
-        n_h = c.horizon(k)
-        predictions = {j: predict(self.used[j], k, n_h) for j in self.listens_to}
-        result = c.solve(k, x, rho, predictions)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, result.rho_plan, x))
-        self.own.commanded(k, result.u)
+        decision = decide(c, self.own, k, self.delay, x, rho, self.used, self.limits.samples)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
+        self.own.commanded(k + self.delay, decision.u)
+        result = decision.result
+        solve_ms = 0.0 if result is None else result.solve_ms
         self.cmd_pub.put(
             encode_cmd(
                 self.robot,
                 self.q,
                 k,
-                result.u,
-                solve_ms=result.solve_ms,
-                residual=result.terminal_residual,
-                status=result.status,
+                decision.u,
+                solve_ms=solve_ms,
+                residual=0.0 if result is None else result.terminal_residual,
+                status=decision.status,
                 stale=stale,
                 rejected=self.rejections.take(),
                 predicted=predicted,
@@ -427,7 +431,7 @@ class Agent:
         )
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
-        self.solve_s += result.solve_ms / 1e3
+        self.solve_s += solve_ms / 1e3
 
     def _take_plans(self, k: int) -> None:
         """Per source robot, the newest plan made before k becomes the one used (a robot
@@ -468,8 +472,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh link lease: a hung agent loses its liveliness after about this (default 1000)",
     )
     p.add_argument("--relay", action="store_true", help="take plans from the radio relay")
+    p.add_argument(
+        "--command-delays",
+        type=delay_list,
+        default=(),
+        metavar="D1,D2,…",
+        help="per robot, the samples its commands take to reach the plant (the relay's "
+        "fixed command latency): each robot plans for its own (launch passes these)",
+    )
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
+
+
+def delay_list(text: str) -> tuple[int, ...]:
+    try:
+        delays = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of whole samples: {text!r}") from None
+    if any(d < 0 for d in delays):
+        raise argparse.ArgumentTypeError(f"a delay below 0 samples: {text!r}")
+    return delays
 
 
 def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.Session | None:
@@ -496,6 +518,15 @@ def serve(args: argparse.Namespace) -> int:
         )
         return EXIT_BAD_INPUT
     robot = args.robot - 1
+    delays = args.command_delays
+    if delays and (len(delays) != scenario.n or (any(delays) and not args.relay)):
+        problem = (
+            f"{len(delays)} delays for {scenario.n} robots"
+            if len(delays) != scenario.n
+            else "delays need the radio relay (--relay)"
+        )
+        print(f"python -m agents: error: --command-delays: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
@@ -537,6 +568,7 @@ def serve(args: argparse.Namespace) -> int:
             plan_timeout=args.plan_timeout,
             memory_timeout=args.memory_timeout,
             relay=args.relay,
+            command_delays=args.command_delays,
         )
         state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
         subs = [

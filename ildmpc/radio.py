@@ -39,7 +39,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ildmpc.controllers.base import IDLE, SolveResult, failed
 from ildmpc.model import nominal_model
+from ildmpc.plans import NeighbourPlan, predict
 from ildmpc.scenario import Scenario, ScenarioError
 
 if TYPE_CHECKING:
@@ -211,6 +213,11 @@ class RadioConfig:
     impair: frozenset[str] = frozenset({PLANS})
     default: LinkModel = PERFECT
     links: Mapping[LinkKey, LinkModel] = field(default_factory=dict)
+
+    def command_delays(self, n: int, dt: float) -> tuple[int, ...]:
+        """Per robot, the fixed latency of its command link in samples: the delay d it
+        plans for in lockstep (`decide`). Jitter comes on top and is not planned for."""
+        return tuple(self.model((COMMANDS, i, PLANT)).delay_samples(dt)[0] for i in range(n))
 
     def model(self, link: LinkKey) -> LinkModel:
         if link in self.links:
@@ -525,6 +532,65 @@ class OwnState:
         return x, rho
 
 
+def planned_delays(
+    radio: RadioConfig | None, scenario: Scenario, *, realtime: bool = False
+) -> tuple[int, ...]:
+    """The command delay each robot of a run plans for: its command link's fixed latency in
+    samples, in lockstep; none without a radio or in real time (where a latency is seconds,
+    not a whole number of samples)."""
+    if radio is None or realtime:
+        return (0,) * scenario.n
+    return radio.command_delays(scenario.n, scenario.dt)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What robot i sends at sample k when its commands reach the plant d samples late."""
+
+    u: FloatArray  # the command, for sample k + d
+    rho_plan: FloatArray  # ρ from sample k: its prediction over k … k+d−1, then its plan
+    result: SolveResult | None  # the solve for k + d (None: idle, k + d ≥ T)
+
+    @property
+    def status(self) -> str:
+        return IDLE if self.result is None else self.result.status
+
+
+def decide(
+    controller: RobotController,
+    own: OwnState,
+    k: int,
+    delay: int,
+    x: FloatArray,
+    rho: float,
+    plans: Mapping[int, NeighbourPlan],
+    samples: int,
+) -> Decision:
+    """Robot i's decision at sample k, from its state (x, ρ) for k, for a command delay d.
+
+    d = 0: the plain receding-horizon step. d > 0 (a command sent at k is applied at
+    k + d): the inputs for k … k+d−1 are already on their way, so it predicts its state
+    at k + d from (x, ρ) with them (`own`: its controller's model) and solves for k + d;
+    its plan starts at k with the predicted ρ over k … k+d−1, so that every neighbour,
+    whatever its own d, reads it as a plan made at k. In the last d samples there is
+    nothing to decide (idle: a zero command that arrives after the end)."""
+    target = k + delay
+    if delay == 0:
+        ahead = [rho]
+    else:
+        ahead = [own.estimate(t)[1] for t in range(k, min(target, samples) + 1)]
+        ahead[0] = rho
+    if target >= samples:
+        return Decision(np.zeros(2), np.asarray(ahead, dtype=float), None)
+    if delay:
+        x, rho = own.estimate(target)
+    n_h = controller.horizon(target)
+    predictions = {j: predict(plans[j], target, n_h) for j in controller.listens_to}
+    result = controller.solve(target, x, rho, predictions)
+    rho_plan = result.rho_plan if delay == 0 else np.concatenate((ahead[:-1], result.rho_plan))
+    return Decision(result.u, rho_plan, result)
+
+
 # --------------------------------------------------------------------------- in process
 
 
@@ -550,7 +616,6 @@ def simulate_radio(
     from ildmpc.learning import RobotLearner
     from ildmpc.memory import Iteration, RobotTrajectory
     from ildmpc.model import Plant
-    from ildmpc.plans import NeighbourPlan, predict
     from ildmpc.simulate import RunResult
     from ildmpc.wire import plan_sources
 
@@ -560,6 +625,7 @@ def simulate_radio(
     plant = Plant(scenario)
     learners = [RobotLearner(scenario, i) for i in range(n)]
     own = [OwnState(scenario, i) for i in range(n)]
+    delays = planned_delays(radio, scenario)
     result = RunResult(scenario, controller)
     schedule = Schedule(scenario, controller, iterations)
     start = time.perf_counter()
@@ -629,22 +695,22 @@ def simulate_radio(
                     plans[j] = made[j][index] if index >= 0 else defaults[j]
                     if j in c.listens_to and index != k:
                         trs[i].stale_plans += 1
-                n_h = c.horizon(k)
-                preds = {j: predict(plans[j], k, n_h) for j in c.listens_to}
-                r = c.solve(k, x, rho, preds)
-                cmds[i, k] = r.u
-                own[i].commanded(k, r.u)
+                d = delays[i]
+                decision = decide(c, own[i], k, d, x, rho, plans, samples)
+                cmds[i, k] = decision.u
+                own[i].commanded(k + d, decision.u)
                 tr = trs[i]
                 tr.x[k], tr.rho[k] = x_k[i], rho_k[i]
-                tr.solve_ms[k] = r.solve_ms
-                tr.terminal_residual[k] = r.terminal_residual
-                tr.failed_solves += r.status != "solved"
-                made[i].append(NeighbourPlan(k, r.rho_plan, scenario.robots[i].rho_rate))
+                if decision.result is not None:
+                    tr.solve_ms[k] = decision.result.solve_ms
+                    tr.terminal_residual[k] = decision.result.terminal_residual
+                tr.failed_solves += failed(decision.status)
+                made[i].append(NeighbourPlan(k, decision.rho_plan, scenario.robots[i].rho_rate))
             for i in range(n):
                 index = newest(cmd_due[i], k)
                 if index >= 0:
                     applied[i] = cmds[i, index]
-                if index != k:
+                if index != k - delays[i] and k >= delays[i]:  # not the command for k
                     trs[i].held_commands += 1
                 trs[i].u[k] = applied[i]
             x_next, rho_next = plant.step(k, applied)

@@ -28,7 +28,7 @@ import math
 import re
 import secrets
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -268,14 +268,22 @@ class Limits:
     samples: int  # T
     horizon: int  # M
     u_max: float
+    # Per robot, the command delay d it plans for (lockstep radio; docs/protocol.md §4.3):
+    # its plan made at k starts at k and runs d samples further. Empty: none.
+    delays: tuple[int, ...] = ()
 
     @classmethod
-    def of(cls, scenario: Scenario) -> Limits:
-        return cls(scenario.n, scenario.samples, scenario.horizon, scenario.u_max)
+    def of(cls, scenario: Scenario, delays: Sequence[int] = ()) -> Limits:
+        return cls(scenario.n, scenario.samples, scenario.horizon, scenario.u_max, tuple(delays))
 
-    def plan_length(self, k: int) -> int:
-        """ρ(k|k) … ρ(k+N|k): N + 1 values with N = min(M, T − k)."""
-        return min(self.horizon, self.samples - k) + 1
+    def delay(self, robot: int) -> int:
+        return self.delays[robot] if self.delays else 0
+
+    def plan_length(self, k: int, robot: int = 0) -> int:
+        """ρ(k|k) … ρ(k+N|k): N + 1 values with N = min(M + d, T − k) (d: the robot's
+        command delay: its plan made at k is for k + d onwards, preceded by its
+        prediction of ρ over k … k + d − 1)."""
+        return min(self.horizon + self.delay(robot), self.samples - k) + 1
 
 
 # --------------------------------------------------------------------------- messages
@@ -729,7 +737,7 @@ def decode_plan(payload: bytes, robot: int, limits: Limits, *, auth: Auth | None
     if type(initial) is not bool:
         raise Rejected(MALFORMED, "initial: not a boolean")
     rho = body.get("rho")
-    length = limits.plan_length(k)
+    length = limits.plan_length(k, robot)
     if initial and type(rho) is list and 1 <= len(rho) <= length:
         length = len(rho)  # an initial plan may be shorter: predict extends it at its rate
     return PlanMsg(

@@ -82,6 +82,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
+from ildmpc.controllers.base import failed
 from ildmpc.iteration import Schedule
 from ildmpc.memory import INITIAL, LEARNING
 from ildmpc.metrics import iteration_performance
@@ -425,7 +426,7 @@ class FleetMonitor:
         r.lost += msg.stale
         if it is not None:
             it.lost += msg.stale
-        if msg.status != "solved":
+        if failed(msg.status):
             r.failed += 1
             if it is not None and i not in it.told_failed:
                 it.told_failed.add(i)

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
 from ildmpc.radio import COUNTERS
@@ -126,6 +127,7 @@ class FleetConfig:
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
+    command_delays: tuple[int, ...] = ()  # per robot, the command delay it plans for
     plan_timeout: float = 2.0
     cmd_timeout: float = 2.0
     startup_timeout: float = 60.0
@@ -256,7 +258,7 @@ class Fleet:
         self.store = store
         self.scenario = config.scenario
         self.n = config.scenario.n
-        self.limits = Limits.of(config.scenario)
+        self.limits = Limits.of(config.scenario, config.command_delays)
         self.keys = Keys(config.run_id)
         self.key = config.key if config.key is not None else new_key()
         self.auth = Auth(self.key, config.run_id)
@@ -391,7 +393,7 @@ class Fleet:
 
     def _agent_argv(self, i: int) -> list[str]:
         cfg = self.config
-        return self._child_argv(
+        argv = self._child_argv(
             "agents",
             f"robot{i + 1}",
             "--robot",
@@ -401,6 +403,9 @@ class Fleet:
             "--lease",
             str(cfg.lease_ms),
         )
+        if any(cfg.command_delays):
+            argv += ["--command-delays", ",".join(map(str, cfg.command_delays))]
+        return argv
 
     def _spawn(self) -> None:
         self.children.append(self._start("plant", self.keys.alive("plant"), self._plant_argv()))
@@ -730,7 +735,7 @@ class Fleet:
         col.settle_cmd(i, k)
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
-        col.failed[i] += msg.status != "solved"
+        col.failed[i] += failed(msg.status)
         col.stale[i] += msg.stale
         col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected

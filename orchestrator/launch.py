@@ -18,7 +18,7 @@ import numpy as np
 from rich.console import Console
 
 from ildmpc.memory import Iteration
-from ildmpc.radio import RadioConfig, radio_from_dict
+from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario
 from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.cli import BadInput
@@ -293,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"secure: credentials and access control in {secure.directory}")
         if radio is not None:  # what the plant's radio reads, and a record
             config.relay, config.radio = True, out / "radio.json"
+            config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
         try:

@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 
 from ildmpc.model import Plant
-from ildmpc.radio import Medium, RadioConfig, radio_from_dict
+from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
@@ -83,7 +83,8 @@ class PlantEmulator:
     ) -> None:
         self.scenario = scenario
         self.keys = keys
-        self.limits = Limits.of(scenario)
+        self.delays = planned_delays(radio, scenario, realtime=realtime)
+        self.limits = Limits.of(scenario, self.delays)
         self.n, self.samples = scenario.n, scenario.samples
         self.cmd_timeout = cmd_timeout
         self.realtime = realtime
@@ -137,6 +138,7 @@ class PlantEmulator:
             publish_plan=lambda to, sender, payload: plan_pubs[(to, sender)].put(payload),
             publish_state=lambda to, payload: state_pubs[to].put(payload),
             publish_tick=tick,
+            command_delays=self.delays,
         )
 
     # ------------------------------------------------------------------ events

@@ -49,6 +49,7 @@ class RadioRelay:
         publish_plan: PublishPlan,
         publish_state: PublishState,
         publish_tick: PublishTick,
+        command_delays: Sequence[int] = (),
     ) -> None:
         self.medium = medium
         self.n = len(sources)
@@ -60,7 +61,9 @@ class RadioRelay:
         self._publish_state = publish_state
         self._publish_tick = publish_tick
         self.commands = np.zeros((self.n, 2))  # the newest command delivered, per robot
-        self.command_k = [-1] * self.n  # and the sample it was for
+        self.command_k = [-1] * self.n  # and the sample it was sent at
+        # Per robot, the delay d its agent plans for: the command sent at k is for k + d.
+        self.delays = tuple(command_delays) or (0,) * self.n
         self.forwarded = 0
 
     def start(self, q: int) -> None:
@@ -123,8 +126,10 @@ class RadioRelay:
         return out
 
     def fresh_command(self, robot: int, k: int) -> bool:
-        """The command applied at step k is robot's command for k (not held or late)."""
-        return self.command_k[robot] == k
+        """The command applied at step k is robot's command for k (not held or late): the
+        one it sent at k − d. Before sample d it sent none for those steps, by design."""
+        d = self.delays[robot]
+        return k < d or self.command_k[robot] == k - d
 
     # ------------------------------------------------------------------ deliveries
 

@@ -6,13 +6,16 @@ same run bit for bit, and an impaired run is exactly the in-process `simulate_ra
 
 from __future__ import annotations
 
+import itertools
 import math
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import PATIENT, launch_argv, running, short_scenario, summary
+from netutil import PATIENT, REPO, launch_argv, running, short_scenario, summary
 
 from ildmpc.model import nominal_model
 from ildmpc.radio import (
@@ -326,6 +329,76 @@ def test_own_state_following_ildmpc_predicts_the_uncertain_disturbed_plant_exact
     np.testing.assert_allclose(x, plant.x[robot], rtol=0, atol=1e-9)
     assert rho == pytest.approx(float(plant.rho[robot]), abs=1e-9)
     assert np.max(np.abs(nominal.estimate(steps)[0] - plant.x[robot])) > 1e-3
+
+
+# --------------------------------------------------------------------------- command delay
+
+
+@pytest.mark.parametrize("latency_ms", [100, 200])
+def test_a_robot_that_plans_for_its_command_delay_keeps_learning(latency_ms: int) -> None:
+    """Commands 1 or 2 samples late on every command link: each robot solves at k for
+    k + d from its predicted state, so the plant applies what it planned — no command
+    counts as held, and the learning iterations never raise Φ (before, 2 samples made them
+    diverge, Φ ≈ 7000)."""
+    config = radio_from_dict({"impair": "commands", "latency_ms": latency_ms}, SCENARIO)
+    assert config.command_delays(SCENARIO.n, SCENARIO.dt) == (latency_ms // 100,) * SCENARIO.n
+    run = simulate_radio(SCENARIO, "ildmpc", 3, config)
+    phi = [it.phi for it in run.iterations]
+    learning = phi[2:]
+    assert learning[0] <= min(phi[:2]) * (1 + 1e-6), phi
+    assert all(b <= a * (1 + 1e-6) for a, b in itertools.pairwise(learning)), phi
+    assert all(
+        r.held_commands == 0 and r.failed_solves == 0 for it in run.iterations for r in it.robots
+    )
+
+
+def test_a_delayed_decision_is_for_k_plus_d_and_its_plan_starts_at_k() -> None:
+    from ildmpc.controllers import make_controller
+    from ildmpc.controllers.base import IDLE
+    from ildmpc.iteration import IterationSpec
+    from ildmpc.learning import RobotLearner
+    from ildmpc.memory import INITIAL
+    from ildmpc.plans import NeighbourPlan
+    from ildmpc.radio import decide
+    from ildmpc.wire import Limits
+
+    robot, d, samples = 1, 2, SCENARIO.samples
+    spec = IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5})
+    controller = make_controller(SCENARIO, robot, spec, RobotLearner(SCENARIO, robot))
+    own = OwnState(SCENARIO, robot)
+    own.follow(controller)
+    plans = {
+        j: NeighbourPlan.initial(SCENARIO.robots[j].rho0, SCENARIO.robots[j].rho_rate)
+        for j in controller.listens_to
+    }
+    x0, rho0 = own.estimate(0)
+    first = decide(controller, own, 0, d, x0, rho0, plans, samples)
+    limits = Limits.of(SCENARIO, [0, d, 0, 0, 0])
+    assert len(first.rho_plan) == limits.plan_length(0, robot) == SCENARIO.horizon + d + 1
+    # ρ over 0 … d−1 is its prediction with the zero inputs the plant holds meanwhile.
+    want = [own.estimate(t)[1] for t in range(d)]
+    np.testing.assert_array_equal(first.rho_plan[:d], want)
+    assert first.result is not None and first.result.status == "solved"
+    assert first.rho_plan[d] == pytest.approx(own.estimate(d)[1])  # the solve's ρ(k+d|k)
+    # The last d samples: nothing to decide.
+    k = samples - d
+    late = decide(controller, own, k, d, *own.estimate(k), plans, samples)
+    assert late.result is None and late.status == IDLE and not late.u.any()
+    assert len(late.rho_plan) == limits.plan_length(k, robot) == d + 1
+
+
+def test_an_agent_refuses_command_delays_that_do_not_fit_the_fleet(tmp_path: Path) -> None:
+    key = tmp_path / "run.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o600)
+    for delays, problem in (("1,1", "2 delays for 5 robots"), ("0,1,0,0,0", "--relay")):
+        done = subprocess.run(
+            [sys.executable, "-m", "agents", "--robot", "1", "--connect", "tcp/127.0.0.1:9",
+             "--scenario", "lane-change", "--key-file", str(key), "--command-delays", delays],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.count("\n") == 1 and problem in done.stderr, done.stderr
 
 
 # --------------------------------------------------------------------------- real runs

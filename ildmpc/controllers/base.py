@@ -26,6 +26,14 @@ FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 SOLVED = "solved"
+# No decision: a robot planning for a command delay d has nothing to decide in the last d
+# samples (its command would reach the plant after the iteration's end).
+IDLE = "idle"
+
+
+def failed(status: str) -> bool:
+    """A solve that did not give the controller's own input (idle is not a solve)."""
+    return status not in (SOLVED, IDLE)
 
 
 @dataclass(frozen=True)
