@@ -250,6 +250,9 @@ def run(args: argparse.Namespace) -> int:
     def ready(endpoint: str) -> None:
         nonlocal subscription
         console.print(f"router: {endpoint} (run id {config.run_id})")
+        if any(config.command_delays):  # what a remote agent must be given, too
+            delays = ",".join(map(str, config.command_delays))
+            console.print(f"command delays planned for: --command-delays {delays}")
         if dash is not None:  # the fleet's own session is open now; the dashboard only listens
             subscription = subscribe(fleet.session, fleet.keys, dash.put)
             dash.start()
@@ -336,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
             "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
         },
         radio=None if radio is None else radio.as_dict(),
+        command_delays=list(config.command_delays) or None,
         restarts=restart_summary(fleet),
         messages_lost=int(sum(r.messages_lost for it in result.iterations for r in it.robots)),
         degradation={

@@ -462,6 +462,9 @@ def test_a_run_with_every_link_lossy_and_late_is_the_in_process_radio_run_to_the
     )
     s = launched(tmp_path / "run", "--radio", str(radio))
     assert all(math.isfinite(p) for p in phis(s))
+    # Robot 4's commands take 150 ms, 2 samples: its agent plans for them (the jitter of
+    # every link comes on top, unplanned).
+    assert s["command_delays"] == [0, 0, 0, 2, 0]
     d = s["degradation"]
     for name in DEGRADATION:
         assert d[name] > 0, name
