@@ -25,6 +25,7 @@ its own state for the sample was lost or is late, on its own prediction of it
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import secrets
 import sys
@@ -62,6 +63,7 @@ from ildmpc.wire import (
     newer,
     plan_sources,
 )
+from orchestrator.options import positive_seconds
 from orchestrator.zenoh_util import (
     EXIT_BAD_INPUT,
     EXIT_FAILURE,
@@ -459,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory-timeout", type=float, default=5.0, help="seconds per memory query")
     p.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_seconds,
         default=60.0,
         help="seconds to wait for the orchestrator's router and run to be there: an agent "
         "may start first (default 60)",
@@ -498,14 +500,17 @@ def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.
     """A client session, retried every 0.2 s for up to `timeout` seconds: a client whose
     router is not listening yet fails at open (an agent's host may boot first)."""
     deadline = time.monotonic() + timeout
-    while True:
+    for attempt in itertools.count():
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
+            if attempt == 0:
+                log.info("no router at %s yet; retrying for up to %g s", endpoint, timeout)
             if time.monotonic() >= deadline:
                 log.debug("cannot connect to %s: %s", endpoint, exc)
                 return None
             time.sleep(0.2)
+    raise AssertionError("unreachable")
 
 
 def serve(args: argparse.Namespace) -> int:

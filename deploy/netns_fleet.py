@@ -26,17 +26,20 @@ so the two must agree to rounding (relative difference ≤ 1e-9), else the exit 
 Writes OUT/hosts.json (namespaces, addresses, robots and pids per host), OUT/netns/ (the
 run: summary.json, the store, logs/) and OUT/one-host/. Every process it starts is stopped
 and every namespace deleted when it ends, however it ends (SIGKILL of this script aside:
-then its children die with it, and the next run with the same --tag deletes the namespaces).
+then every process it started gets SIGKILL too — they ask the kernel for it at start — and
+the next run with the same --tag deletes the namespaces).
 
 Needs root (or CAP_NET_ADMIN and CAP_SYS_ADMIN) and iproute2. Where namespaces cannot be
 made it says why in one line and exits with 77 (the test suite skips on that); bad options
-exit with 2. Link latency is not emulated here (this kernel has no netem): the plant
-emulator's radio (`launch --latency/--loss`) is the way to impair the links.
+exit with 2. The fleet runs without the plant's radio emulation, and the veths add no
+latency (this kernel has no netem): what crosses the namespaces is the real protocol over
+real TCP, unimpaired.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import math
 import os
@@ -59,6 +62,7 @@ HUB_ADDRESS = f"{SUBNET}.1"
 PORT = 7447  # the hub's own stack: nothing else listens there
 SAME_PHI = 1e-9  # relative: the lockstep run is deterministic, so only rounding may differ
 STOP_GRACE_S = 10.0
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class Unavailable(Exception):
@@ -168,6 +172,7 @@ class Processes:
                 stdin=subprocess.DEVNULL,
                 stdout=out,
                 stderr=subprocess.STDOUT,
+                preexec_fn=_die_with_this_script,
             )
         self.running.append((name, proc))
         return proc
@@ -184,6 +189,14 @@ class Processes:
                 proc.kill()
                 proc.wait()
         self.running.clear()
+
+
+def _die_with_this_script() -> None:
+    """In the child, before exec: SIGKILL when this script dies, even by SIGKILL (the
+    request survives `ip netns exec`'s exec). The orchestrator's own children do the same
+    for it, so nothing of a run outlives the script."""
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
@@ -367,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"netns_fleet: {exc}: stopped every process, deleted the namespaces", file=sys.stderr)
         return 128 + signal.Signals[str(exc)].value
     finally:
+        # A second Ctrl-C or SIGTERM must not cut the clean-up short.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         procs.stop()
         lan.delete()
 

@@ -24,7 +24,12 @@ from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.cli import BadInput
 from orchestrator.dashboard import Dashboard, FleetMonitor
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.options import add_scenario_options, default_out, non_negative_int
+from orchestrator.options import (
+    add_scenario_options,
+    default_out,
+    non_negative_int,
+    positive_seconds,
+)
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.store import IterationStore, StoreError, scenario_meta
 from orchestrator.supervision import (
@@ -46,16 +51,6 @@ from orchestrator.zenoh_util import (
 )
 
 _ENDPOINT = re.compile(r"tcp/[^\s:/]+:\d{1,5}|tls/[^\s:/]+:\d{1,5}|tcp/\[[0-9a-fA-F:]+\]:\d{1,5}")
-
-
-def positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0 seconds, got {text!r}")
-    return value
 
 
 def _number(kind: str, low: float, high: float) -> Any:

@@ -74,6 +74,16 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
     parser.add_argument("--out", type=Path, default=None, help="run directory")
 
 
+def positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not value > 0 or value == float("inf"):  # NaN fails the first test
+        raise argparse.ArgumentTypeError(f"must be > 0 seconds, got {text!r}")
+    return value
+
+
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario)
     graph = getattr(args, "graph", None)

@@ -38,7 +38,7 @@ from ildmpc.scenario import Scenario
 from ildmpc.wire import CMD, CONTROL, STATE, Keys
 from orchestrator.cli import BadInput
 from orchestrator.dashboard import FINISHED, Dashboard, FleetMonitor
-from orchestrator.options import DEFAULT_SCENARIO, positive_int
+from orchestrator.options import DEFAULT_SCENARIO, positive_int, positive_seconds
 from orchestrator.zenoh_util import (
     EXIT_FAILURE,
     EXIT_OK,
@@ -55,16 +55,6 @@ log = logging.getLogger("orchestrator.watch")
 
 _RETRY_S = 0.2
 _RING = 1 << 14  # samples a ring channel holds before it drops its oldest
-
-
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0 seconds, got {text!r}")
-    return value
 
 
 def _refresh_rate(text: str) -> float:
@@ -97,7 +87,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=positive_int, default=None)
     p.add_argument(
         "--wait",
-        type=_positive_seconds,
+        type=positive_seconds,
         default=30.0,
         metavar="S",
         help="seconds to wait for the router and the run to appear (default 30)",

@@ -26,12 +26,14 @@ def namespaces() -> list[str]:
 def run_script(*args: str) -> subprocess.CompletedProcess[str]:
     with running([sys.executable, str(SCRIPT), *args]) as proc:  # killed with its group
         stdout, stderr = proc.communicate(timeout=TIMEOUT)
-    assert group_members(proc.pid) == []
+        left = group_members(proc.pid)  # before the group kill: what the script left
+    assert left == [], f"the script left processes {left}"
     return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
 
 def test_a_fleet_across_four_namespaces_has_the_one_host_runs_phi(tmp_path: Path) -> None:
     tag = f"t{os.getpid()}"
+    left: list[str] = []
     try:
         done = run_script(
             "--robots", "5", "--samples", "30", "--iterations", "2",
@@ -41,11 +43,11 @@ def test_a_fleet_across_four_namespaces_has_the_one_host_runs_phi(tmp_path: Path
             pytest.skip(done.stderr.strip())
         assert done.returncode == 0, done.stdout + done.stderr
     finally:
-        for name in namespaces():  # the script deletes them; a killed script would not
-            if name.startswith(f"{tag}-"):
-                subprocess.run(["ip", "netns", "delete", name], check=False)
+        left = [name for name in namespaces() if name.startswith(f"{tag}-")]
+        for name in left:  # the script deletes them; a killed script would not
+            subprocess.run(["ip", "netns", "delete", name], check=False)
+    assert left == [], f"the script left namespaces {left}"
     assert "the same Φ: 4 and 4 iterations" in done.stdout
-    assert not [name for name in namespaces() if name.startswith(f"{tag}-")]
     hosts = json.loads((tmp_path / "out" / "hosts.json").read_text())
     assert hosts["hub"]["namespace"] == f"{tag}-hub" and "orchestrator" in hosts["hub"]["pids"]
     assert [h["robots"] for h in hosts["hosts"]] == [[1, 4], [2, 5], [3]]

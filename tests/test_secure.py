@@ -518,11 +518,17 @@ def test_a_robot_host_that_boots_before_the_orchestrator_waits_for_it(tmp_path: 
     out = tmp_path / "run"
     argv, robot5 = remote_robot5(tmp_path, out, samples=20, iterations=1)
     agent = subprocess.Popen(
-        robot5, cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True
+        [*robot5, "-v"], cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True
     )
     try:
-        with pytest.raises(subprocess.TimeoutExpired):  # no router yet: it must not give up
-            agent.wait(timeout=1.0)
+        assert agent.stderr is not None
+        lines = []
+        for _ in range(20):  # bounded: it logs the failed connection among its first lines
+            lines.append(agent.stderr.readline())
+            if "no router at tcp/127.0.0.1:" in lines[-1] or not lines[-1]:
+                break
+        assert "retrying" in lines[-1], lines
+        assert agent.poll() is None  # … and it did not give up
         with running_logged(argv, tmp_path / "stderr") as proc:
             proc.communicate(timeout=TIMEOUT)
             assert proc.returncode == 0, (tmp_path / "stderr").read_text()
