@@ -103,15 +103,15 @@ class Agent:
         plan_timeout: float,
         memory_timeout: float,
         relay: bool = False,
-        command_delays: Sequence[int] = (),
     ) -> None:
         self.scenario = scenario
         self.robot = robot
         self.keys = keys
         self.session = session
-        self.limits = Limits.of(scenario, command_delays)
-        # The command delay d this robot plans for: what it sends at k is for k + d.
-        self.delay = self.limits.delay(robot)
+        self.limits = Limits.of(scenario)
+        # The command delay d this robot plans for (what it sends at k is for k + d): the
+        # run's, from its start message or join reply (`_use_delays`).
+        self.delay = 0
         self.plan_timeout = plan_timeout
         self.memory_timeout = memory_timeout
         self.sources = plan_sources(scenario, robot)  # every robot whose plans we take
@@ -229,7 +229,23 @@ class Agent:
             log.info("agent %d: %s (%s)", self.robot + 1, msg.command, msg.reason)
             self.done = True
             return
+        self._use_delays(msg.delays)
         self._begin(msg.spec())
+
+    def _use_delays(self, delays: tuple[int, ...]) -> None:
+        """The run's command delays, from a start or a join (docs/protocol.md §6)."""
+        if delays and len(delays) != self.scenario.n:
+            raise AgentError(
+                f"agent {self.robot + 1}: the run has command delays for {len(delays)} "
+                f"robots, the scenario {self.scenario.n}: not the run's scenario"
+            )
+        if any(delays) and not self.relay:
+            raise AgentError(
+                f"agent {self.robot + 1}: the run's radio delays commands; start the agent "
+                "with --relay"
+            )
+        self.limits = Limits.of(self.scenario, delays)
+        self.delay = self.limits.delay(self.robot)
 
     def join(self, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next
@@ -258,6 +274,7 @@ class Agent:
                     log.info(
                         "agent %d: joins iteration %d at sample %d", self.robot + 1, msg.q, msg.k
                     )
+                    self._use_delays(msg.delays)
                     self._begin(msg.spec, joined_at=msg.k)
                     if msg.state is not None:
                         self._on_state(key, msg.state)
@@ -474,26 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh link lease: a hung agent loses its liveliness after about this (default 1000)",
     )
     p.add_argument("--relay", action="store_true", help="take plans from the radio relay")
-    p.add_argument(
-        "--command-delays",
-        type=delay_list,
-        default=(),
-        metavar="D1,D2,…",
-        help="per robot, the samples its commands take to reach the plant (the relay's "
-        "fixed command latency): each robot plans for its own (launch passes these)",
-    )
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
-
-
-def delay_list(text: str) -> tuple[int, ...]:
-    try:
-        delays = tuple(int(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a list of whole samples: {text!r}") from None
-    if any(d < 0 for d in delays):
-        raise argparse.ArgumentTypeError(f"a delay below 0 samples: {text!r}")
-    return delays
 
 
 def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.Session | None:
@@ -523,15 +522,6 @@ def serve(args: argparse.Namespace) -> int:
         )
         return EXIT_BAD_INPUT
     robot = args.robot - 1
-    delays = args.command_delays
-    if delays and (len(delays) != scenario.n or (any(delays) and not args.relay)):
-        problem = (
-            f"{len(delays)} delays for {scenario.n} robots"
-            if len(delays) != scenario.n
-            else "delays need the radio relay (--relay)"
-        )
-        print(f"python -m agents: error: --command-delays: {problem}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
@@ -573,7 +563,6 @@ def serve(args: argparse.Namespace) -> int:
             plan_timeout=args.plan_timeout,
             memory_timeout=args.memory_timeout,
             relay=args.relay,
-            command_delays=args.command_delays,
         )
         state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
         subs = [

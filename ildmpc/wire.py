@@ -45,6 +45,8 @@ FloatArray = NDArray[np.float64]
 SCHEMA = 1
 MAX_PAYLOAD = 1 << 20  # bytes; a memory reply for T = 10 000 samples is ~0.7 MB
 MAX_STATUS = 200  # characters of a solver status
+MAX_ROBOTS = 10_000  # entries of a per-robot list (the delays)
+MAX_DELAY = 10_000  # samples of a command delay
 PLANT = "plant"
 ORCHESTRATOR = "orchestrator"
 
@@ -360,6 +362,7 @@ class ControlMsg:
     controller: str = ""  # START: the controller of the iteration
     params: dict[str, float] | None = None  # START: the iteration's parameters
     reason: str = ""  # STOP / ABORT: why, for the log
+    delays: tuple[int, ...] = ()  # START: per robot, the command delay it plans for
 
     def spec(self) -> IterationSpec:
         return IterationSpec(self.q, self.kind, self.controller, dict(self.params or {}))
@@ -377,6 +380,7 @@ class JoinMsg:
     running: bool
     spec: IterationSpec | None = None
     state: bytes | None = None
+    delays: tuple[int, ...] = ()  # running: per robot, the command delay it plans for
 
 
 # --------------------------------------------------------------------------- encoding
@@ -486,12 +490,18 @@ def _spec_fields(spec: IterationSpec) -> dict[str, Any]:
     }
 
 
+def _delay_fields(delays: Sequence[int]) -> dict[str, Any]:
+    """The run's command delays (§6), only when some robot has one."""
+    return {"delays": [int(d) for d in delays]} if any(delays) else {}
+
+
 def encode_control(
     q: int,
     command: str,
     *,
     spec: IterationSpec | None = None,
     reason: str = "",
+    delays: Sequence[int] = (),
     auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(CONTROL, ORCHESTRATOR, q, 0)
@@ -500,6 +510,7 @@ def encode_control(
         if spec is None:
             raise ValueError("a start message needs the iteration's spec")
         body.update(_spec_fields(spec))
+        body.update(_delay_fields(delays))
     else:
         body["reason"] = reason
     return _out(body, auth, lambda keys: keys.control)
@@ -534,6 +545,7 @@ def encode_join(
     spec: IterationSpec | None = None,
     k: int = 0,
     state: bytes | None = None,
+    delays: Sequence[int] = (),
     auth: Auth | None = None,
 ) -> bytes:
     """The orchestrator's reply to agent i's join query: iteration `spec` is running (with
@@ -544,6 +556,7 @@ def encode_join(
     body["running"] = spec is not None
     if spec is not None:
         body.update(_spec_fields(spec))
+        body.update(_delay_fields(delays))
         if state is not None:
             body["state"] = bytes(state)
     return _out(body, auth, lambda keys: keys.join(robot))
@@ -602,6 +615,18 @@ def _int(body: dict[str, Any], name: str, low: int, high: int) -> int:
     if not low <= value <= high:
         raise Rejected(RANGE, f"{name} = {value} outside [{low}, {high}]")
     return value
+
+
+def _delays(body: dict[str, Any]) -> tuple[int, ...]:
+    """The optional `delays`: whole samples per robot (the receiver checks the count)."""
+    value = body.get("delays")
+    if value is None:
+        return ()
+    if type(value) is not list or not 1 <= len(value) <= MAX_ROBOTS:
+        raise Rejected(MALFORMED, f"delays: not a list of 1 … {MAX_ROBOTS} integers")
+    if any(type(d) is not int or not 0 <= d <= MAX_DELAY for d in value):
+        raise Rejected(RANGE, f"delays: each must be an integer in [0, {MAX_DELAY}]")
+    return tuple(value)
 
 
 def _float(body: dict[str, Any], name: str, *, cost: bool = False) -> float:
@@ -775,7 +800,7 @@ def decode_control(payload: bytes, *, auth: Auth | None = None) -> ControlMsg:
     command = body.get("command")
     if command == START:
         spec = _spec(body, q)
-        return ControlMsg(q, START, spec.kind, spec.controller, spec.params)
+        return ControlMsg(q, START, spec.kind, spec.controller, spec.params, delays=_delays(body))
     if command in (STOP, ABORT):
         return ControlMsg(q, command, reason=_str(body, "reason", default=""))
     raise Rejected(MALFORMED, f"command: {command!r} is not start, stop or abort")
@@ -830,7 +855,7 @@ def decode_join(
     state = body.get("state")
     if state is not None and type(state) is not bytes:
         raise Rejected(MALFORMED, "state: not bytes")
-    return JoinMsg(robot, q, k, True, _spec(body, q), state)
+    return JoinMsg(robot, q, k, True, _spec(body, q), state, _delays(body))
 
 
 # --------------------------------------------------------------------------- receivers

@@ -403,8 +403,6 @@ class Fleet:
             "--lease",
             str(cfg.lease_ms),
         )
-        if any(cfg.command_delays):
-            argv += ["--command-delays", ",".join(map(str, cfg.command_delays))]
         return argv
 
     def _spawn(self) -> None:
@@ -605,7 +603,14 @@ class Fleet:
                 latest = col.latest[robot]
                 k, state = latest if latest is not None else (0, None)
                 reply = encode_join(
-                    robot, nonce, q=spec.q, spec=spec, k=k, state=state, auth=self.auth
+                    robot,
+                    nonce,
+                    q=spec.q,
+                    spec=spec,
+                    k=k,
+                    state=state,
+                    delays=self.config.command_delays,
+                    auth=self.auth,
                 )
             else:
                 reply = encode_join(robot, nonce, q=0, auth=self.auth)
@@ -634,7 +639,9 @@ class Fleet:
         self._phase = f"iteration {q}"
         self._running, self._sample = (spec, col), None
         started = time.perf_counter()
-        self._control.put(encode_control(q, START, spec=spec, auth=self.auth))
+        self._control.put(
+            encode_control(q, START, spec=spec, delays=self.config.command_delays, auth=self.auth)
+        )
         stall = Deadline(cfg.stall_timeout)
         grace: Deadline | None = None
         try:

@@ -245,9 +245,6 @@ def run(args: argparse.Namespace) -> int:
     def ready(endpoint: str) -> None:
         nonlocal subscription
         console.print(f"router: {endpoint} (run id {config.run_id})")
-        if any(config.command_delays):  # what a remote agent must be given, too
-            delays = ",".join(map(str, config.command_delays))
-            console.print(f"command delays planned for: --command-delays {delays}")
         if dash is not None:  # the fleet's own session is open now; the dashboard only listens
             subscription = subscribe(fleet.session, fleet.keys, dash.put)
             dash.start()

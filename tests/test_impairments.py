@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import itertools
 import math
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import PATIENT, REPO, launch_argv, running, short_scenario, summary
+from netutil import PATIENT, launch_argv, running, short_scenario, summary
 
 from ildmpc.model import nominal_model
 from ildmpc.radio import (
@@ -385,20 +383,6 @@ def test_a_delayed_decision_is_for_k_plus_d_and_its_plan_starts_at_k() -> None:
     late = decide(controller, own, k, d, *own.estimate(k), plans, samples)
     assert late.result is None and late.status == IDLE and not late.u.any()
     assert len(late.rho_plan) == limits.plan_length(k, robot) == d + 1
-
-
-def test_an_agent_refuses_command_delays_that_do_not_fit_the_fleet(tmp_path: Path) -> None:
-    key = tmp_path / "run.key"
-    key.write_text("ab" * 32 + "\n")
-    key.chmod(0o600)
-    for delays, problem in (("1,1", "2 delays for 5 robots"), ("0,1,0,0,0", "--relay")):
-        done = subprocess.run(
-            [sys.executable, "-m", "agents", "--robot", "1", "--connect", "tcp/127.0.0.1:9",
-             "--scenario", "lane-change", "--key-file", str(key), "--command-delays", delays],
-            cwd=REPO, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert done.returncode == 2, done.stderr
-        assert done.stderr.count("\n") == 1 and problem in done.stderr, done.stderr
 
 
 # --------------------------------------------------------------------------- real runs

@@ -180,6 +180,23 @@ def test_control_round_trips() -> None:
         wire.encode_control(1, wire.START)
 
 
+def test_the_command_delays_ride_on_a_start_and_a_join_reply() -> None:
+    spec = IterationSpec(2, LEARNING, "ildmpc")
+    delays = (0, 2, 0, 1, 0)
+    start = wire.decode_control(wire.encode_control(2, wire.START, spec=spec, delays=delays))
+    assert start.delays == delays and start.spec() == spec
+    none = wire.encode_control(2, wire.START, spec=spec, delays=(0,) * 5)
+    assert "delays" not in unpack(none) and wire.decode_control(none).delays == ()
+    join = wire.encode_join(1, NONCE, q=2, spec=spec, k=4, delays=delays)
+    assert wire.decode_join(join, 1, NONCE, LIMITS).delays == delays
+    # A delayed robot's plan is d samples longer: ρ from k, then its plan from k + d.
+    limits = replace(LIMITS, delays=delays)
+    plan = wire.encode_plan(1, 2, 3, np.zeros(LIMITS.horizon + 3), np.zeros(3))
+    assert len(wire.decode_plan(plan, 1, limits).rho) == LIMITS.horizon + 3
+    assert reason(plan, lambda p: wire.decode_plan(p, 1, LIMITS)) == SHAPE
+    assert limits.plan_length(LIMITS.samples - 1, 1) == 2  # near the end: up to T
+
+
 def test_memory_round_trip_is_bit_exact() -> None:
     s = stored()
     got = wire.decode_memory(wire.encode_memory(s, robot=1), 2, LIMITS, robot=1)
@@ -292,6 +309,10 @@ def test_control_rejections() -> None:
         ({"params": [1.0]}, MALFORMED),
         ({"params": {"w": math.nan}}, NON_FINITE),
         ({"k": 1}, RANGE),
+        ({"delays": "1,2"}, MALFORMED),
+        ({"delays": []}, MALFORMED),
+        ({"delays": [0, -1]}, RANGE),
+        ({"delays": [0, 1.5]}, RANGE),
     ]:
         assert reason(pack({**start, **change}), wire.decode_control) == expected, change
 
