@@ -30,14 +30,16 @@ class RobotTrajectory:
     u: FloatArray  # (T, 2)
     solve_ms: FloatArray  # (T,) wall time of each solve
     terminal_residual: FloatArray  # (T,) ‖terminal-constraint slack‖∞ (0 without one)
-    failed_solves: int = 0  # solves whose status was not "solved" (a fallback input ran)
+    failed_solves: int = 0  # solves whose status was not "solved" (a fallback input ran;
+    # an "idle" sample, with nothing to decide, is no solve)
     stale_plans: int = 0  # neighbour plans that had not arrived in time (shifted instead)
     held_commands: int = 0  # samples at which the plant held this robot's last command
     messages_rejected: int = 0
     # Samples at which its own state had not reached the robot (it acted on its prediction).
     states_predicted: int = 0
     # What the emulated radio (ildmpc.radio) did to this robot's links: plans to it, states
-    # to it, commands from it, lost or delivered late (a late message may still be used).
+    # to it, commands from it, lost or delivered late (a late message may still be used; a
+    # command delayed by the latency its robot plans for counts as late too).
     plans_lost: int = 0
     plans_late: int = 0
     states_lost: int = 0

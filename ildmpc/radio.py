@@ -526,10 +526,18 @@ class OwnState:
 
     def estimate(self, k: int) -> tuple[FloatArray, float]:
         """X_i(k), ρ_i(k) predicted from the newest state known at or before k."""
-        x, rho = self.x.copy(), self.rho
-        for t in range(self.k, k):
+        return self.ahead(self.k, self.x.copy(), self.rho, k)[-1]
+
+    def ahead(
+        self, k: int, x: FloatArray, rho: float, target: int
+    ) -> list[tuple[FloatArray, float]]:
+        """(X_i(t), ρ_i(t)) for t = k … target, rolled forward from (x, ρ) at k with the
+        inputs commanded for those samples ([0, 0] for one never commanded)."""
+        path = [(x, rho)]
+        for t in range(k, target):
             x, rho = self._step(t, x, rho, self.inputs.get(t, np.zeros(2)))
-        return x, rho
+            path.append((x, rho))
+        return path
 
 
 def planned_delays(
@@ -575,15 +583,11 @@ def decide(
     whatever its own d, reads it as a plan made at k. In the last d samples there is
     nothing to decide (idle: a zero command that arrives after the end)."""
     target = k + delay
-    if delay == 0:
-        ahead = [rho]
-    else:
-        ahead = [own.estimate(t)[1] for t in range(k, min(target, samples) + 1)]
-        ahead[0] = rho
+    path = own.ahead(k, x, rho, min(target, samples)) if delay else [(x, rho)]
+    ahead = [r for _, r in path]  # ρ over k … min(k + d, T)
     if target >= samples:
         return Decision(np.zeros(2), np.asarray(ahead, dtype=float), None)
-    if delay:
-        x, rho = own.estimate(target)
+    x, rho = path[-1]
     n_h = controller.horizon(target)
     predictions = {j: predict(plans[j], target, n_h) for j in controller.listens_to}
     result = controller.solve(target, x, rho, predictions)

@@ -82,7 +82,7 @@ _TOP = (
 )
 _KILL = re.compile(r"(\d+)@(\d+):(\d+)")
 NO_KILL = "none"
-RISE_ALLOWANCE = 1e-6  # relative, as Theorem 2's check (algorithm.md §7.1)
+RISE_ALLOWANCE = 1e-6  # relative, as the Theorem 2 tests allow (tests/test_theorems.py)
 
 
 @dataclass(frozen=True)
@@ -377,7 +377,7 @@ def _fill(result: CaseResult, summary: dict, run_dir: Path, experiment: Experime
     final = result.phi[-1]
     # system.md: the first learning iteration at most the best initial run, each learning
     # iteration at most the one before. Count the iterations that break it by more than
-    # algorithm.md §7.1's allowance (1e-6 relative): a repeated Φ is not a rise.
+    # the Theorem 2 tests' allowance (1e-6 relative): a repeated Φ is not a rise.
     rises, before = 0, best_initial
     for p in learning:
         rises += bool(p > before + RISE_ALLOWANCE * abs(before))
