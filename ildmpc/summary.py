@@ -8,21 +8,12 @@ from typing import Any
 import numpy as np
 
 from ildmpc.memory import Iteration
+from ildmpc.radio import COUNTERS as RADIO_COUNTERS
 
 SCHEMA = 1
 # The RobotTrajectory counters of missing messages, per iteration in the summary (totals,
 # and per robot under "per_robot").
-DEGRADATION = (
-    "stale_plans",
-    "held_commands",
-    "states_predicted",
-    "plans_lost",
-    "plans_late",
-    "states_lost",
-    "states_late",
-    "commands_lost",
-    "commands_late",
-)
+DEGRADATION = ("stale_plans", "held_commands", "states_predicted", *RADIO_COUNTERS)
 
 
 def iteration_summary(it: Iteration) -> dict[str, Any]:

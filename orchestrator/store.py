@@ -38,6 +38,7 @@ import numpy as np
 
 from ildmpc.formation import scale_formation
 from ildmpc.memory import FloatArray, Iteration, RobotTrajectory, StoredIteration
+from ildmpc.radio import COUNTERS as RADIO_COUNTERS
 from ildmpc.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario_path
 
 log = logging.getLogger(__name__)
@@ -91,14 +92,8 @@ _COUNTERS = (
     "stale_plans",
     "held_commands",
     "messages_rejected",
-    # what the emulated radio did
     "states_predicted",
-    "plans_lost",
-    "plans_late",
-    "states_lost",
-    "states_late",
-    "commands_lost",
-    "commands_late",
+    *RADIO_COUNTERS,  # what the emulated radio did
 )
 
 
