@@ -15,7 +15,7 @@ import os
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +120,21 @@ def children_of(pid: int) -> list[tuple[int, str]]:
         if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
             found.append((int(entry.name), cmdline))
     return found
+
+
+def assert_launch_refuses(out: Path, args: Sequence[str], err: Callable[[], str]) -> None:
+    """`launch --out out *args` in this process: status 2, one line on stderr (`err()`
+    reads it), no traceback, and no run directory — refused before anything started."""
+    from orchestrator import cli
+
+    try:
+        status = cli.main(["launch", "--out", str(out), *args])
+    except SystemExit as exc:  # argparse's own errors
+        status = exc.code
+    assert status == 2
+    text = err()
+    assert len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
+    assert not out.exists()
 
 
 def short_scenario(name: str, samples: int) -> Scenario:

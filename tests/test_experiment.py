@@ -42,22 +42,7 @@ def test_a_tiny_sweep_runs_every_case_as_a_launch_and_writes_its_table_and_plot(
     spec = tmp_path / "tiny.toml"
     spec.write_text(TINY)
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator", "experiment", str(spec), "--out", str(out)],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        stdout, stderr = proc.communicate(timeout=TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, stderr
-    assert group_members(proc.pid) == []  # every case's processes are gone
+    stdout, _ = run_experiment(spec, out)  # every case's processes are gone
     assert "case 1/2 (loss=0.0)" in stdout and "case 2/2 (loss=0.5)" in stdout
     assert "against loss" in stdout
 
@@ -103,7 +88,7 @@ def run_experiment(spec: Path, out: Path) -> tuple[str, str]:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, stderr
-    assert group_members(proc.pid) == []
+    assert group_members(proc.pid) == []  # every case's processes are gone
     return stdout, stderr
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import PATIENT, launch_argv, running, short_scenario, summary
+from netutil import PATIENT, assert_launch_refuses, launch_argv, running, short_scenario, summary
 
 from ildmpc.model import nominal_model
 from ildmpc.radio import (
@@ -248,14 +248,7 @@ def test_impair_names() -> None:
 def test_bad_impairment_options_are_one_line_and_status_2(
     tmp_path: Path, args: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    try:
-        status = cli.main(["launch", "--out", str(tmp_path / "r"), *args])
-    except SystemExit as exc:  # argparse's own errors
-        status = exc.code
-    assert status == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    assert not (tmp_path / "r").exists()
+    assert_launch_refuses(tmp_path / "r", args, lambda: capsys.readouterr().err)
 
 
 def test_a_bad_radio_file_names_the_file_and_the_field(

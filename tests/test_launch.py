@@ -21,6 +21,7 @@ from netutil import (
     PATIENT,
     REPO,
     alive,
+    assert_launch_refuses,
     children_of,
     group_members,
     kill_group,
@@ -37,7 +38,6 @@ from ildmpc.iteration import IterationSpec
 from ildmpc.memory import INITIAL
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
-from orchestrator import cli
 from orchestrator.store import IterationStore
 from orchestrator.zenoh_util import free_endpoint, zenoh_config
 
@@ -288,14 +288,7 @@ def test_bad_launch_input_is_one_line_and_status_2(
     tmp_path: Path, args: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
     # In this process: bad input is refused before any process or session is started.
-    try:
-        status = cli.main(["launch", "--out", str(tmp_path / "r"), *args])
-    except SystemExit as exc:  # argparse's own errors
-        status = exc.code
-    assert status == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    assert not (tmp_path / "r").exists()
+    assert_launch_refuses(tmp_path / "r", args, lambda: capsys.readouterr().err)
 
 
 def test_a_busy_listen_port_is_bad_input(tmp_path: Path) -> None:
