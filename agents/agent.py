@@ -108,10 +108,9 @@ class Agent:
         self.robot = robot
         self.keys = keys
         self.session = session
+        # Its command delays are the run's, from its start message or join reply
+        # (`_use_delays`); until then none.
         self.limits = Limits.of(scenario)
-        # The command delay d this robot plans for (what it sends at k is for k + d): the
-        # run's, from its start message or join reply (`_use_delays`).
-        self.delay = 0
         self.plan_timeout = plan_timeout
         self.memory_timeout = memory_timeout
         self.sources = plan_sources(scenario, robot)  # every robot whose plans we take
@@ -232,6 +231,11 @@ class Agent:
         self._use_delays(msg.delays)
         self._begin(msg.spec())
 
+    @property
+    def delay(self) -> int:
+        """The command delay d this robot plans for: what it sends at k is for k + d."""
+        return self.limits.delay(self.robot)
+
     def _use_delays(self, delays: tuple[int, ...]) -> None:
         """The run's command delays, from a start or a join (docs/protocol.md §6)."""
         if delays and len(delays) != self.scenario.n:
@@ -245,7 +249,6 @@ class Agent:
                 "with --relay"
             )
         self.limits = Limits.of(self.scenario, delays)
-        self.delay = self.limits.delay(self.robot)
 
     def join(self, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next
