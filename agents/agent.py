@@ -35,6 +35,20 @@ from collections.abc import Sequence
 import numpy as np
 import zenoh
 
+from fleetlink.options import positive_seconds
+from fleetlink.session import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILURE,
+    EXIT_OK,
+    Deadline,
+    EventQueue,
+    OneLineParser,
+    add_child_scenario_arguments,
+    add_zenoh_arguments,
+    child_scenario,
+    run_main,
+    zenoh_config,
+)
 from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
@@ -62,20 +76,6 @@ from ildmpc.wire import (
     encode_plan,
     newer,
     plan_sources,
-)
-from orchestrator.options import positive_seconds
-from orchestrator.zenoh_util import (
-    EXIT_BAD_INPUT,
-    EXIT_FAILURE,
-    EXIT_OK,
-    Deadline,
-    EventQueue,
-    OneLineParser,
-    add_child_scenario_arguments,
-    add_zenoh_arguments,
-    child_scenario,
-    run_main,
-    zenoh_config,
 )
 
 log = logging.getLogger("agent")

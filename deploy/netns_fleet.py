@@ -12,7 +12,7 @@ only a veth link to the hub's bridge — and runs a locked-down fleet across it:
     <tag>-h3   eth0 10.77.0.13/24 agents of robots 3, 6, …
 
 exactly as deploy/README.md describes for real hosts: a deployment from
-`python -m orchestrator.secure` (router with user/password authentication and access
+`python -m fleetlink.secure` (router with user/password authentication and access
 control), `launch --deployment … --listen tcp/10.77.0.1:7447 --remote-agents 1,…,N`, and on
 each robot host `python -m agents --robot I --connect tcp/10.77.0.1:7447 --zenoh-config
 robotI.json5 --key-file run.key`. A robot host reaches the router only over its veth: its
@@ -201,7 +201,7 @@ def _die_with_this_script() -> None:
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
     """The options that make every process build exactly this scenario (launch's rule)."""
-    from orchestrator.zenoh_util import child_scenario_argv
+    from fleetlink.session import child_scenario_argv
 
     return child_scenario_argv(args)
 
@@ -209,8 +209,8 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
 def check_scenario(args: argparse.Namespace) -> int:
     """The fleet's size, from the scenario as every process will build it; bad input exits 2
     before any namespace is made."""
+    from fleetlink.options import scenario_from_args
     from ildmpc.scenario import ScenarioError
-    from orchestrator.options import scenario_from_args
 
     try:
         return scenario_from_args(args).n
@@ -235,7 +235,7 @@ def run_across(args: argparse.Namespace, lan: Lan, procs: Processes, out: Path) 
     """The fleet across the namespaces; returns the run directory."""
     scenario = scenario_argv(args)
     deployment, run = out / "deployment", out / "netns"
-    secure = python("-m", "orchestrator.secure", *scenario, "--run-id", lan.tag)
+    secure = python("-m", "fleetlink.secure", *scenario, "--run-id", lan.tag)
     subprocess.run(
         [*secure, "--out", str(deployment)], check=True, capture_output=True, text=True, cwd=REPO
     )
@@ -316,8 +316,8 @@ def compare(across: list[float], one: list[float]) -> bool:
 
 
 def parser() -> argparse.ArgumentParser:
+    from fleetlink.options import add_scenario_options
     from orchestrator.cli import OneLineParser
-    from orchestrator.options import add_scenario_options
 
     p = OneLineParser(
         prog="netns_fleet",

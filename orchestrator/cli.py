@@ -16,14 +16,11 @@ from typing import NoReturn
 
 from rich.logging import RichHandler
 
+from fleetlink.options import BadInput
 from ildmpc.scenario import ScenarioError
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 log = logging.getLogger("orchestrator")
-
-
-class BadInput(ValueError):
-    """Input the user must fix: printed as one line, exit status 2."""
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -33,7 +30,16 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
-COMMANDS = ("simulate", "compare", "launch", "experiment", "report", "watch", "resume")
+# command -> module: the views (report, watch) live in fleetview, the rest here.
+COMMANDS = {
+    "simulate": "orchestrator.simulate",
+    "compare": "orchestrator.compare",
+    "launch": "orchestrator.launch",
+    "experiment": "orchestrator.experiment",
+    "report": "fleetview.report",
+    "watch": "fleetview.watch",
+    "resume": "orchestrator.resume",
+}
 
 
 def _command_modules(only: str | None = None) -> list:
@@ -43,9 +49,9 @@ def _command_modules(only: str | None = None) -> list:
     modules = []
     for name in names:
         try:
-            modules.append(importlib.import_module(f"orchestrator.{name}"))
+            modules.append(importlib.import_module(COMMANDS[name]))
         except ModuleNotFoundError as exc:
-            if exc.name != f"orchestrator.{name}":
+            if exc.name != COMMANDS[name]:
                 raise
     return modules
 

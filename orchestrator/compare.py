@@ -20,12 +20,12 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from fleetlink.options import add_scenario_options, default_out, scenario_from_args
 from ildmpc.memory import INITIAL, Iteration
 from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import simulate
 from ildmpc.summary import iteration_summary
-from orchestrator.options import add_scenario_options, default_out, scenario_from_args
 from orchestrator.simulate import (
     add_report_option,
     finish,

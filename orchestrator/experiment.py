@@ -55,14 +55,13 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from fleetlink.options import BadInput, scenario_from_args
+from fleetlink.session import Terminated, install_signal_handlers
 from ildmpc.iteration import CONTROLLERS
 from ildmpc.memory import INITIAL, LEARNING
 from ildmpc.metrics import stage_costs
 from ildmpc.radio import radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
-from orchestrator.cli import BadInput
-from orchestrator.options import scenario_from_args
-from orchestrator.zenoh_util import Terminated, install_signal_handlers
 
 ROOT = Path(__file__).resolve().parents[1]
 FACTORS = ("loss", "latency_ms", "jitter_ms", "burst", "impair", "seed", "kill")
@@ -420,7 +419,7 @@ def _restarts(summary: dict) -> int:
 def _formation_error(run_dir: Path, experiment: Experiment) -> tuple[float, float]:
     """Ψ(0) and the mean Ψ over the last tenth of the samples of the final iteration
     (Ψ = Σ_i Ψ_i: every robot's pose error and formation error together)."""
-    from orchestrator.store import IterationStore
+    from runstore.store import IterationStore
 
     with IterationStore(run_dir / "memory.sqlite", readonly=True) as store:
         last = store.iterations()[-1]

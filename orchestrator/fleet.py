@@ -43,6 +43,13 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from fleetlink.session import (
+    PARENT_ENV,
+    Deadline,
+    EventQueue,
+    free_endpoint,
+    zenoh_config,
+)
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -71,14 +78,7 @@ from ildmpc.wire import (
     format_key,
     new_key,
 )
-from orchestrator.store import IterationStore
-from orchestrator.zenoh_util import (
-    PARENT_ENV,
-    Deadline,
-    EventQueue,
-    free_endpoint,
-    zenoh_config,
-)
+from runstore.store import IterationStore
 
 log = logging.getLogger("orchestrator.fleet")
 

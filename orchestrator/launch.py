@@ -17,30 +17,14 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from ildmpc.memory import Iteration
-from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
-from ildmpc.scenario import Scenario
-from ildmpc.summary import DEGRADATION, run_summary
-from orchestrator.cli import BadInput
-from orchestrator.dashboard import Dashboard, FleetMonitor
-from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.options import (
+from fleetlink.options import (
+    BadInput,
     add_scenario_options,
     default_out,
     non_negative_int,
     positive_seconds,
 )
-from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
-from orchestrator.store import IterationStore, StoreError, scenario_meta
-from orchestrator.supervision import (
-    add_supervision_options,
-    apply_supervision,
-    launch_options,
-    restart_summary,
-    secure_deployment,
-)
-from orchestrator.watch import subscribe
-from orchestrator.zenoh_util import (
+from fleetlink.session import (
     EXIT_FAILURE,
     EXIT_OK,
     Terminated,
@@ -49,6 +33,22 @@ from orchestrator.zenoh_util import (
     child_scenario_argv,
     install_signal_handlers,
 )
+from fleetview.dashboard import Dashboard, FleetMonitor
+from fleetview.watch import subscribe
+from ildmpc.memory import Iteration
+from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
+from ildmpc.scenario import Scenario
+from ildmpc.summary import DEGRADATION, run_summary
+from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
+from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
+from orchestrator.supervision import (
+    add_supervision_options,
+    apply_supervision,
+    launch_options,
+    restart_summary,
+    secure_deployment,
+)
+from runstore.store import IterationStore, StoreError, scenario_meta
 
 _ENDPOINT = re.compile(r"tcp/[^\s:/]+:\d{1,5}|tls/[^\s:/]+:\d{1,5}|tcp/\[[0-9a-fA-F:]+\]:\d{1,5}")
 

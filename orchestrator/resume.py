@@ -21,9 +21,10 @@ from typing import Any
 
 from rich.console import Console
 
+from fleetlink.options import BadInput
 from ildmpc.iteration import Schedule
-from orchestrator.cli import EXIT_OK, BadInput
-from orchestrator.store import FILENAME, IterationStore, StoreError
+from orchestrator.cli import EXIT_OK
+from runstore.store import FILENAME, IterationStore, StoreError
 
 # Options whose stored value is a path, and those that are lists of tuples.
 _PATHS = ("zenoh_config", "key_file", "radio")

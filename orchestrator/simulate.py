@@ -14,13 +14,12 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from fleetlink.options import BadInput, add_scenario_options, default_out, scenario_from_args
 from ildmpc.memory import Iteration
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult, simulate
 from ildmpc.summary import iteration_summary, run_summary
-from orchestrator.cli import BadInput
-from orchestrator.options import add_scenario_options, default_out, scenario_from_args
-from orchestrator.store import FILENAME, IterationStore, scenario_meta
+from runstore.store import FILENAME, IterationStore, scenario_meta
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -75,7 +74,7 @@ def finish(console: Console, out: Path, *, make_report: bool) -> None:
     """Print where the memory is and how to make the report; make it if asked."""
     console.print(f"memory: {out / FILENAME}", soft_wrap=True)
     if make_report:
-        from orchestrator.report import make_report as build
+        from fleetview.report import make_report as build
 
         console.print(f"report: {build(out)}", soft_wrap=True)
     console.print(f"make the report: python -m orchestrator report {out}", soft_wrap=True)

@@ -9,8 +9,8 @@
 - `--key-file FILE`: the run's message-authentication key (default: a fresh random one,
   handed to the children on a pipe; a file for agents on other hosts);
 - `--secure`: a locked-down router with per-run credentials and access control
-  (orchestrator/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
-- `--deployment DIR`: a locked-down deployment written by `python -m orchestrator.secure`
+  (fleetlink/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
+- `--deployment DIR`: a locked-down deployment written by `python -m fleetlink.secure`
   (router config, credentials, run key, run id) — the multi-host setup of deploy/README.md;
 - `--remote-agents ROBOTS` (or `--remote`): robots whose agents run on other hosts
   (deploy/README.md): not started here; the run waits for them to join, and for a dead one
@@ -27,12 +27,11 @@ import signal
 from pathlib import Path
 from typing import Any
 
+from fleetlink.options import BadInput, non_negative_int
+from fleetlink.secure import Deployment, read_deployment, write_deployment
+from fleetlink.session import RunKeyError, read_key_file
 from ildmpc.wire import Keys
-from orchestrator.cli import BadInput
 from orchestrator.fleet import Fault, Fleet, FleetConfig
-from orchestrator.options import non_negative_int
-from orchestrator.secure import Deployment, read_deployment, write_deployment
-from orchestrator.zenoh_util import RunKeyError, read_key_file
 
 _FAULT = re.compile(r"(\d+)@(\d+):(\d+)")
 
@@ -94,7 +93,7 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="a deployment from python -m orchestrator.secure: its router config, "
+        help="a deployment from python -m fleetlink.secure: its router config, "
         "credentials, run key and run id",
     )
     g.add_argument(
@@ -135,7 +134,7 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
     if args.remote and args.secure:
         raise BadInput(
             "--remote-agents with --secure: remote agents need their credentials before the run; "
-            "write one with python -m orchestrator.secure and give --deployment"
+            "write one with python -m fleetlink.secure and give --deployment"
         )
     if args.deployment is not None:
         if args.secure or args.zenoh_config is not None:

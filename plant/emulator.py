@@ -26,6 +26,19 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from fleetlink.session import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILURE,
+    EXIT_OK,
+    Deadline,
+    EventQueue,
+    OneLineParser,
+    add_child_scenario_arguments,
+    add_zenoh_arguments,
+    child_scenario,
+    run_main,
+    zenoh_config,
+)
 from ildmpc.model import Plant
 from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
@@ -47,19 +60,6 @@ from ildmpc.wire import (
     newer,
     plan_receivers,
     plan_sources,
-)
-from orchestrator.zenoh_util import (
-    EXIT_BAD_INPUT,
-    EXIT_FAILURE,
-    EXIT_OK,
-    Deadline,
-    EventQueue,
-    OneLineParser,
-    add_child_scenario_arguments,
-    add_zenoh_arguments,
-    child_scenario,
-    run_main,
-    zenoh_config,
 )
 from plant.radio import RadioRelay
 

@@ -19,8 +19,8 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from fleetlink.session import free_endpoint
 from ildmpc.scenario import Scenario, load_scenario
-from orchestrator.zenoh_util import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 # Generous waits for a machine shared by several engineers: they bound a broken test's

@@ -17,6 +17,20 @@ import numpy as np
 import pytest
 from rich.console import Console
 
+from fleetlink.session import Terminated, install_signal_handlers
+from fleetview.dashboard import (
+    ABORTED,
+    DEAD,
+    FINISHED,
+    LEFT,
+    LOST,
+    RUNNING,
+    UP,
+    Dashboard,
+    FleetMonitor,
+    FleetSnapshot,
+    render,
+)
 from ildmpc.formation import scale_formation
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration
@@ -31,20 +45,6 @@ from ildmpc.wire import (
     encode_control,
     encode_state,
 )
-from orchestrator.dashboard import (
-    ABORTED,
-    DEAD,
-    FINISHED,
-    LEFT,
-    LOST,
-    RUNNING,
-    UP,
-    Dashboard,
-    FleetMonitor,
-    FleetSnapshot,
-    render,
-)
-from orchestrator.zenoh_util import Terminated, install_signal_handlers
 
 SAMPLES = 12
 RUN = "test-run"

@@ -32,14 +32,14 @@ from netutil import (
     summary,
 )
 
+from fleetlink.session import free_endpoint, zenoh_config
 from ildmpc import wire
 from ildmpc.formation import scale_formation
 from ildmpc.iteration import IterationSpec
 from ildmpc.memory import INITIAL
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
-from orchestrator.store import IterationStore
-from orchestrator.zenoh_util import free_endpoint, zenoh_config
+from runstore.store import IterationStore
 
 TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from matplotlib import image
 
+from fleetview.figures import RunData, world_positions
+from fleetview.report import FIGURE_DIR, FIGURES, REPORT
 from ildmpc.scenario import load_scenario
 from orchestrator.cli import main
-from orchestrator.figures import RunData, world_positions
-from orchestrator.report import FIGURE_DIR, FIGURES, REPORT
-from orchestrator.store import IterationStore, scenario_from_meta
+from runstore.store import IterationStore, scenario_from_meta
 
 SAMPLES = 40
 

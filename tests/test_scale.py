@@ -24,7 +24,7 @@ from netutil import (
 from ildmpc.formation import scale_formation
 from ildmpc.simulate import simulate
 from ildmpc.wire import plan_sources
-from orchestrator.store import IterationStore
+from runstore.store import IterationStore
 
 TIMEOUT = 300  # seconds: bounds a broken run; never asserted
 ROBOTS, SAMPLES, ITERATIONS = 20, 20, 1

@@ -39,13 +39,13 @@ from netutil import (
     summary,
 )
 
+from fleetlink.secure import robot_user, write_deployment
+from fleetlink.session import free_endpoint, zenoh_config
 from ildmpc import wire
 from ildmpc.iteration import IterationSpec
 from ildmpc.memory import LEARNING, StoredIteration
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
-from orchestrator.secure import robot_user, write_deployment
-from orchestrator.zenoh_util import free_endpoint, zenoh_config
 
 TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -439,13 +439,13 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
 def remote_robot5(
     tmp_path: Path, out: Path, samples: int, iterations: int
 ) -> tuple[list[str], list[str]]:
-    """A deployment from `python -m orchestrator.secure` (run id `lab`); the orchestrator's
+    """A deployment from `python -m fleetlink.secure` (run id `lab`); the orchestrator's
     argv on it with robot 5 on another host, and robot 5's agent's argv."""
     deployment = tmp_path / "lab"
     python = launch_argv(tmp_path)[0]
     scenario = ["--scenario", "lane-change", "--samples", str(samples)]
     made = subprocess.run(
-        [python, "-m", "orchestrator.secure", *scenario, "--run-id", "lab",
+        [python, "-m", "fleetlink.secure", *scenario, "--run-id", "lab",
          "--out", str(deployment)],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -474,7 +474,7 @@ def remote_robot5(
 def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash(
     tmp_path: Path,
 ) -> None:
-    """deploy/README.md on loopback: a deployment written by `python -m orchestrator.secure`,
+    """deploy/README.md on loopback: a deployment written by `python -m fleetlink.secure`,
     the orchestrator on it with robot 5 remote, and robot 5's agent started by hand with its
     credentials and the key file — killed mid-run and started again, as its host's service
     manager would."""
@@ -543,7 +543,7 @@ def test_a_robot_host_that_boots_before_the_orchestrator_waits_for_it(tmp_path: 
 
 
 def test_the_example_router_config_is_what_the_generator_writes() -> None:
-    from orchestrator.secure import router_config
+    from fleetlink.secure import router_config
 
     path = REPO / "deploy" / "secure-router.example.json5"
     text = "\n".join(line for line in path.read_text().splitlines() if not line.startswith("//"))

@@ -17,7 +17,7 @@ import pytest
 
 from ildmpc.memory import INITIAL, LEARNING, Iteration, RobotTrajectory
 from ildmpc.scenario import load_scenario
-from orchestrator.store import IterationStore, StoreError, pack, unpack
+from runstore.store import IterationStore, StoreError, pack, unpack
 
 SAMPLES = 12
 ROBOTS = 3
@@ -266,7 +266,7 @@ WRITER = textwrap.dedent(
     from pathlib import Path
     sys.path.insert(0, sys.argv[2])
     from test_store import make_iteration
-    from orchestrator.store import IterationStore
+    from runstore.store import IterationStore
 
     real = IterationStore._insert_trajectory
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import pyte
 import pytest
 
+from fleetlink.session import free_endpoint
 from ildmpc.scenario import load_scenario
-from orchestrator.zenoh_util import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 ROWS, COLS = 24, 80

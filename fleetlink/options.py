@@ -13,6 +13,10 @@ from ildmpc.scenario import Scenario, ScenarioError, load_scenario
 DEFAULT_SCENARIO = "lane-change"
 
 
+class BadInput(ValueError):
+    """Input the user must fix: printed as one line, exit status 2."""
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

@@ -24,10 +24,10 @@ from typing import Any, NoReturn
 
 import zenoh
 
+from fleetlink.options import positive_int, scenario_from_args
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
-from orchestrator.options import positive_int, scenario_from_args
 
 log = logging.getLogger(__name__)
 

@@ -23,14 +23,14 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
+from fleetlink.options import BadInput
+from fleetview import figures
+from fleetview.figures import RunData, label
 from ildmpc.memory import Iteration
 from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
 from ildmpc.summary import iteration_summary
-from orchestrator import figures
-from orchestrator.cli import BadInput
-from orchestrator.figures import RunData, label
-from orchestrator.store import FILENAME, IterationStore, StoreError, scenario_from_meta
+from runstore.store import FILENAME, IterationStore, StoreError, scenario_from_meta
 
 log = logging.getLogger(__name__)
 

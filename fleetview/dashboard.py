@@ -5,7 +5,7 @@ Three parts, from pure to live:
 - `FleetMonitor` folds what a fleet says on the wire — states, commands, control
   messages, liveliness changes — and the orchestrator's iteration-finished summaries
   into the next `FleetSnapshot`. It never touches Zenoh: `feed(event)` takes the same
-  tuples as `orchestrator.zenoh_util.EventQueue` hands out (`("state", key, payload)`,
+  tuples as `fleetlink.session.EventQueue` hands out (`("state", key, payload)`,
   `("cmd", key, payload)`, `("control", key, payload)`, `("alive", key, is_put)`), the
   typed `on_*` methods take decoded messages.
 - `render(snapshot, height=...)` is a pure function from an immutable snapshot to a rich
@@ -19,8 +19,8 @@ Three parts, from pure to live:
 
 How `launch` shows it in-process (stdout a terminal, no `--no-dashboard`)::
 
-    from orchestrator.dashboard import Dashboard, FleetMonitor
-    from orchestrator.watch import subscribe
+    from fleetview.dashboard import Dashboard, FleetMonitor
+    from fleetview.watch import subscribe
 
     dash = None
     if console.is_terminal and not args.no_dashboard:
@@ -58,7 +58,7 @@ How `launch` shows it in-process (stdout a terminal, no `--no-dashboard`)::
 by threads of its own (no Python in Zenoh's routing thread; a full ring drops its oldest
 sample rather than wait), control and liveliness through callbacks that only enqueue.
 The fleet's control loop never waits for the dashboard. `python -m orchestrator watch`
-does the same from its own client session (orchestrator/watch.py).
+does the same from its own client session (fleetview/watch.py).
 """
 
 from __future__ import annotations

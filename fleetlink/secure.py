@@ -21,7 +21,7 @@ A router's ACL holds for messages that pass through it: every process must be a 
 it (peers that talk directly bypass it). The orchestrator's own session is inside the
 embedded router, so its rules matter only when the router is a separate process.
 
-`python -m orchestrator.secure --scenario S --run-id ID --out DIR` writes a deployment's
+`python -m fleetlink.secure --scenario S --run-id ID --out DIR` writes a deployment's
 files (for robots on other hosts); `launch --secure` writes one per run into its run
 directory. Every file is created with mode 0600 in a directory of mode 0700.
 """
@@ -38,16 +38,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ildmpc import wire
-from ildmpc.scenario import Scenario, ScenarioError
-from ildmpc.wire import Keys, plan_receivers, plan_sources
-from orchestrator.zenoh_util import (
+from fleetlink.session import (
     EXIT_BAD_INPUT,
     EXIT_OK,
     OneLineParser,
     add_child_scenario_arguments,
     child_scenario,
 )
+from ildmpc import wire
+from ildmpc.scenario import Scenario, ScenarioError
+from ildmpc.wire import Keys, plan_receivers, plan_sources
 
 ROUTER_FILE = "router.json5"
 DICTIONARY_FILE = "passwords.txt"
@@ -276,7 +276,7 @@ def write_deployment(
     _write_private(
         router,
         _json5(
-            f"Router of run {keys.run_id}: usrpwd + access control (orchestrator/secure.py)",
+            f"Router of run {keys.run_id}: usrpwd + access control (fleetlink/secure.py)",
             router_config(dictionary, keys, scenario),
         ),
     )
@@ -332,7 +332,7 @@ def read_deployment(directory: Path) -> Deployment:
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
-        prog="python -m orchestrator.secure",
+        prog="python -m fleetlink.secure",
         description="Write a locked-down deployment of one run: router config with "
         "user/password authentication and access control, client configs, run key.",
     )
@@ -349,15 +349,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario = child_scenario(args)
         keys = Keys(args.run_id)
     except ScenarioError as exc:
-        print(f"python -m orchestrator.secure: error: {exc}", file=sys.stderr)
+        print(f"python -m fleetlink.secure: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except ValueError as exc:
-        print(f"python -m orchestrator.secure: error: --run-id: {exc}", file=sys.stderr)
+        print(f"python -m fleetlink.secure: error: --run-id: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.out.exists() and any(args.out.iterdir()):
-        print(
-            f"python -m orchestrator.secure: error: --out: {args.out} is not empty", file=sys.stderr
-        )
+        print(f"python -m fleetlink.secure: error: --out: {args.out} is not empty", file=sys.stderr)
         return EXIT_BAD_INPUT
     deployment = write_deployment(
         args.out, keys, scenario, key=None if args.no_key else wire.new_key()

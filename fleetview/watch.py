@@ -6,7 +6,7 @@ It opens its own Zenoh session in client mode (multicast scouting and gossip off
 waits for the router and for a run's orchestrator (the only run on that router, unless
 `--run-id` names one), subscribes to the run's states, commands, `control` key and
 liveliness tokens (see `subscribe`: nothing it does can hold up the router), and shows
-`orchestrator.dashboard` until the run stops (exit 0), is aborted or loses its
+`fleetview.dashboard` until the run stops (exit 0), is aborted or loses its
 orchestrator (exit 1), or Ctrl-C / SIGTERM detaches it (exit 130 / 143). It publishes
 nothing, queries nothing and declares no token: the fleet's control loop never waits
 for it.
@@ -14,7 +14,7 @@ for it.
 The wire carries no description of the scenario, so watch builds it from the same
 options `launch` got (`--scenario`, `--robots`, `--nominal`, `--samples`, `--controller`,
 `--iterations`; the defaults are launch's). `subscribe` is also what `launch` calls to
-show the dashboard in-process (see orchestrator/dashboard.py).
+show the dashboard in-process (see fleetview/dashboard.py).
 """
 
 from __future__ import annotations
@@ -32,14 +32,8 @@ import zenoh
 from rich import get_console
 from rich.console import Console
 
-from ildmpc import wire
-from ildmpc.iteration import CONTROLLERS
-from ildmpc.scenario import Scenario
-from ildmpc.wire import CMD, CONTROL, STATE, Keys
-from orchestrator.cli import BadInput
-from orchestrator.dashboard import FINISHED, Dashboard, FleetMonitor
-from orchestrator.options import DEFAULT_SCENARIO, positive_int, positive_seconds
-from orchestrator.zenoh_util import (
+from fleetlink.options import DEFAULT_SCENARIO, BadInput, positive_int, positive_seconds
+from fleetlink.session import (
     EXIT_FAILURE,
     EXIT_OK,
     RunKeyError,
@@ -50,8 +44,13 @@ from orchestrator.zenoh_util import (
     read_run_key,
     zenoh_config,
 )
+from fleetview.dashboard import FINISHED, Dashboard, FleetMonitor
+from ildmpc import wire
+from ildmpc.iteration import CONTROLLERS
+from ildmpc.scenario import Scenario
+from ildmpc.wire import CMD, CONTROL, STATE, Keys
 
-log = logging.getLogger("orchestrator.watch")
+log = logging.getLogger("fleetview.watch")
 
 _RETRY_S = 0.2
 _RING = 1 << 14  # samples a ring channel holds before it drops its oldest
