@@ -1,5 +1,6 @@
 """What every process of the fleet shares: Zenoh options and configs, the event queue
-that callbacks feed, signals, and the scenario options a child is started with.
+that callbacks feed (and stop signals wake: fleetlink/signals.py), and the scenario
+options a child is started with.
 
 Imports zenoh and the core only (no rich), so the agent and plant processes can use it.
 """
@@ -24,7 +25,8 @@ from typing import Any, NoReturn
 
 import zenoh
 
-from fleetlink.options import positive_int, scenario_from_args
+from fleetlink.options import non_negative_int, positive_int, scenario_from_args
+from fleetlink.signals import Terminated, stop
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
@@ -33,10 +35,6 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 LOOPBACK = "127.0.0.1"
-
-
-class Terminated(Exception):
-    """SIGTERM arrived: unwind, close the session, exit."""
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -164,11 +162,22 @@ def zenoh_config(
 # --------------------------------------------------------------------------- events
 
 
+_WAKE = ("stop signal",)  # what a stop signal puts in every queue, to end its wait
+
+
 class EventQueue:
-    """The one queue a process's main thread waits on; Zenoh callbacks only put here."""
+    """The one queue a process's main thread waits on; Zenoh callbacks only put here.
+
+    A stop signal wakes it, and `get` raises Terminated: the main loop stops at its own
+    wait, never inside the code the signal interrupted (fleetlink/signals.py)."""
 
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        stop.wake_on(self)
+
+    def wake(self) -> None:
+        # From a signal handler: SimpleQueue.put is reentrant, which is what that needs.
+        self._q.put(_WAKE)
 
     def put(self, *event: Any) -> None:
         self._q.put(event)
@@ -206,15 +215,19 @@ class EventQueue:
         return on_token
 
     def get(self, timeout: float | None = None) -> tuple[Any, ...] | None:
-        """The next event, or None after `timeout` seconds (None: wait for ever)."""
+        """The next event, or None after `timeout` seconds (None: wait for ever). Raises
+        Terminated once a stop signal has arrived, before or during the wait."""
+        stop.check()
         try:
-            return (
+            event = (
                 self._q.get(timeout=timeout)
                 if timeout is None or timeout > 0
                 else (self._q.get_nowait())
             )
         except queue.Empty:
             return None
+        stop.check()
+        return None if event is _WAKE else event
 
 
 class Deadline:
@@ -229,16 +242,24 @@ class Deadline:
     def passed(self) -> bool:
         return time.monotonic() >= self.at
 
+    def late(self) -> float:
+        """How long ago it passed (0 if it has not)."""
+        return max(0.0, time.monotonic() - self.at)
+
 
 # --------------------------------------------------------------------------- processes
 
 
 def _raise_terminated(signum: int, frame: FrameType | None) -> None:
-    raise Terminated(signal.Signals(signum).name)
+    raise Terminated(signum)
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM raises Terminated in the main thread; SIGINT stays KeyboardInterrupt."""
+    """SIGTERM raises Terminated in the main thread; SIGINT stays KeyboardInterrupt.
+
+    For the views and `experiment`, whose main thread waits in plain calls (a sleep, a
+    child's wait). A fleet process (orchestrator, plant, agent) uses `stop.install()`
+    instead, which raises nothing from the handler (fleetlink/signals.py)."""
     signal.signal(signal.SIGTERM, _raise_terminated)
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
@@ -278,7 +299,7 @@ def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, help="a built-in name or a TOML file")
     parser.add_argument("--robots", type=positive_int, default=None)
     parser.add_argument("--graph", choices=GRAPHS, default=None)
-    parser.add_argument("--graph-seed", type=int, default=0)
+    parser.add_argument("--graph-seed", type=non_negative_int, default=0)
     parser.add_argument("--nominal", action="store_true")
     parser.add_argument("--samples", type=positive_int, default=None)
 
@@ -314,7 +335,7 @@ def run_main(
     die_with_parent()
     args = parser.parse_args(argv)
     configure_child_logging(role, args.verbose)
-    install_signal_handlers()
+    stop.install()
     try:
         key = read_run_key(args)
         if key is None:
@@ -332,6 +353,6 @@ def run_main(
     except ScenarioError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (KeyboardInterrupt, Terminated):
-        log.info("%s: stopped by a signal", role)
-        return EXIT_OK
+    except Terminated as exc:
+        log.info("%s: stopped by %s", role, exc.name)
+        return exc.exit_status

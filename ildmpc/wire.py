@@ -66,6 +66,11 @@ RANGE = "range"  # q, k, an input or a count outside what the run allows
 STALE = "stale"  # not newer than what the receiver already has
 FORGED = "forged"  # no tag, or not the tag the run's key gives (authentication on)
 REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE, FORGED)
+# What msgpack raises for bytes that are not a message (ValueError covers ExtraData,
+# FormatError, StackError and UnicodeDecodeError; TypeError an unhashable map key). Not
+# Exception: that would also catch what has nothing to do with the bytes (issue 9: an
+# exception a signal handler raised there was taken for a malformed message).
+_NOT_MSGPACK = (ValueError, TypeError, msgpack.UnpackException)
 
 _RUN_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
@@ -585,7 +590,7 @@ def _unpack(
         auth.check(origin(auth.keys), payload)
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises many kinds; every one means "not a message"
+    except _NOT_MSGPACK as exc:
         raise Rejected(MALFORMED, f"not msgpack ({type(exc).__name__})") from None
     if type(body) is not dict:
         raise Rejected(MALFORMED, f"a {type(body).__name__}, not a map")

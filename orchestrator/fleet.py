@@ -34,8 +34,8 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager, suppress
+from collections.abc import Callable, Sequence
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,7 @@ from fleetlink.session import (
     free_endpoint,
     zenoh_config,
 )
+from fleetlink.signals import stop
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -132,7 +133,8 @@ class FleetConfig:
     cmd_timeout: float = 2.0
     startup_timeout: float = 60.0
     stall_timeout: float = 30.0  # no new state for this long: the run is hung
-    cmd_grace: float = 2.0  # after the last state, wait this long for missing commands
+    # After the last state, wait this long (at least --cmd-timeout) for missing commands.
+    cmd_grace: float = 2.0
     key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
@@ -203,7 +205,6 @@ class _Collector:
     residual: np.ndarray = field(init=False)
     got_state: np.ndarray = field(init=False)
     got_cmd: np.ndarray = field(init=False)
-    cmd_done: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         n, t = self.n, self.samples
@@ -215,21 +216,22 @@ class _Collector:
         self.residual = np.zeros((n, t))
         self.got_state = np.zeros((n, t + 1), dtype=bool)
         self.got_cmd = np.zeros((n, t), dtype=bool)
-        # A command is settled when it arrived or the plant held instead (it never will).
-        self.cmd_done = np.zeros((n, t), dtype=bool)
         self.failed = [0] * n
         self.stale = [0] * n
         self.predicted = [0] * n
         self.radio: list[Counter[str]] = [Counter() for _ in range(n)]
         self.rejected = [0] * n
         self.states_left = n * (t + 1)
-        self.cmds_left = n * t
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
 
-    def settle_cmd(self, i: int, k: int) -> None:
-        if not self.cmd_done[i, k]:
-            self.cmd_done[i, k] = True
-            self.cmds_left -= 1
+    def commands_missing(self, never_sent: set[int]) -> int:
+        """Commands not in yet. Every agent sends one per sample, so each is coming —
+        except those the plant held for a robot in `never_sent` (its agent died in this
+        iteration: the commands of the samples before its replacement joined)."""
+        missing = ~self.got_cmd
+        for i in never_sent:
+            missing[i] &= ~self.held[i]
+        return int(missing.sum())
 
     def trajectories(self) -> list[RobotTrajectory]:
         return [
@@ -282,6 +284,8 @@ class Fleet:
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
         self._on_event: Callable[[str], None] = lambda text: None
+        # q → commands an iteration was closed without, at its deadline (for the summary)
+        self.commands_missing: dict[int, int] = {}
 
     # ------------------------------------------------------------------ the run
 
@@ -299,8 +303,10 @@ class Fleet:
         self._on_event = on_event
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
+            stop.check()  # a stop signal before the fleet exists: start nothing
             self._open()
             on_ready(self.endpoint)
+            stop.check()
             self._spawn()
             self._wait_until_up("start-up")
             self.startup_s = time.perf_counter() - start
@@ -315,8 +321,9 @@ class Fleet:
             result.converged = schedule.converged(result.iterations)
             self._stop()
         finally:
-            with _signals_deferred():
-                self._shutdown()
+            # A stop signal now only sets a flag (fleetlink/signals.py): nothing can cut
+            # the clean-up short.
+            self._shutdown()
         result.wall_s = time.perf_counter() - start
         return result
 
@@ -520,6 +527,7 @@ class Fleet:
     def _died(self, child: Child, how: str) -> None:
         """A child is dead (exited, or hung: then killed). The plant fails the run; an agent
         is replaced while restarts are left."""
+        stop.check()  # a child that went with the stop signal (Ctrl-C) is not a failure
         detected = time.monotonic()
         killed = False
         if child.proc is not None and child.proc.poll() is None:
@@ -633,6 +641,7 @@ class Fleet:
         cfg = self.config
         n, samples, q = self.n, self.limits.samples, spec.q
         col = _Collector(n, samples)
+        grace_s = max(cfg.cmd_grace, cfg.cmd_timeout)
         states_at = np.zeros(samples + 1, dtype=int)  # states of sample k received so far
         first_at = np.zeros(samples + 1)
         assert self._control is not None
@@ -643,18 +652,24 @@ class Fleet:
             encode_control(q, START, spec=spec, delays=self.config.command_delays, auth=self.auth)
         )
         stall = Deadline(cfg.stall_timeout)
+        # The record is complete with the plant's last state and every robot's last
+        # command. A command that reaches the orchestrator after the states (the plant
+        # held it, or the radio lost the plant's copy) still counts: wait for it, bounded.
         grace: Deadline | None = None
+        missing = col.n * col.samples
         try:
-            while col.states_left or col.cmds_left:
+            while col.states_left or missing:
                 wait = stall.left() if grace is None else min(stall.left(), grace.left())
                 event = self.events.get(wait)
                 if event is None:
                     if grace is not None and grace.passed():
-                        log.warning(
-                            "iteration %d: %d commands never reached the orchestrator",
-                            q,
-                            col.cmds_left,
+                        text = (
+                            f"iteration {q}: closed without {missing} commands, which had "
+                            f"not reached the orchestrator {grace_s:g} s after the last state"
                         )
+                        log.warning("%s", text)
+                        self._on_event(text)
+                        self.commands_missing[q] = missing
                         break
                     k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
                     raise FleetFailure(
@@ -678,8 +693,9 @@ class Fleet:
                     self._common(event)
                 if not col.states_left:
                     self._running = None  # nothing left to join: the next start will do
-                    if col.cmds_left and grace is None:
-                        grace = Deadline(cfg.cmd_grace)
+                    missing = col.commands_missing({r.robot for r in self.restarts if r.q == q})
+                    if missing and grace is None:
+                        grace = Deadline(grace_s)
         finally:
             self._running, self._sample = None, None
         it = Iteration(q, spec.kind, spec.controller, col.trajectories(), params=dict(spec.params))
@@ -718,8 +734,6 @@ class Fleet:
         if k > 0:
             col.u[i, k - 1] = msg.u
             col.held[i, k - 1] = msg.held
-            if msg.held:
-                col.settle_cmd(i, k - 1)  # the plant held: a command for k − 1 never counts
         col.rejected[i] += msg.rejected
         col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         latest = col.latest[i]
@@ -739,7 +753,6 @@ class Fleet:
             return
         k = msg.k
         col.got_cmd[i, k] = True
-        col.settle_cmd(i, k)
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
         col.failed[i] += failed(msg.status)
@@ -812,23 +825,3 @@ def _reap(children: list[Child], grace: float = 3.0) -> None:
             log.warning("%s (pid %d) ignored SIGTERM; killing it", c.name, c.proc.pid)
             c.proc.kill()
             c.proc.wait()
-
-
-@contextmanager
-def _signals_deferred() -> Iterator[None]:
-    """SIGINT and SIGTERM wait until the block is done (so clean-up cannot be cut short)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list[int] = []
-    previous = {
-        sig: signal.signal(sig, lambda signum, frame: pending.append(signum))
-        for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        if pending:
-            signal.raise_signal(pending[0])

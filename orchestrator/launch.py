@@ -8,7 +8,7 @@ import json
 import math
 import re
 import secrets
-import signal
+import sys
 import tomllib
 from datetime import datetime
 from pathlib import Path
@@ -27,12 +27,11 @@ from fleetlink.options import (
 from fleetlink.session import (
     EXIT_FAILURE,
     EXIT_OK,
-    Terminated,
     add_zenoh_arguments,
     child_scenario,
     child_scenario_argv,
-    install_signal_handlers,
 )
+from fleetlink.signals import Terminated, stop
 from fleetview.dashboard import Dashboard, FleetMonitor
 from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
@@ -221,6 +220,22 @@ def percentile(values: list[float], p: float) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The run; a stop signal (SIGINT, SIGTERM, SIGHUP) at any moment stops every process,
+    keeps every finished iteration in the store (the run can be resumed) and exits with
+    128 + the signal's number."""
+    stop.install()  # the orchestrator's __main__ did already; in-process callers too
+    try:
+        return _run(args)
+    except Terminated as exc:
+        print(
+            f"launch: stopped by {exc.name}; every process stopped, every finished "
+            "iteration stored",
+            file=sys.stderr,
+        )
+        return exc.exit_status
+
+
+def _run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     scenario = config.scenario
     radio = radio_from_args(args, scenario)
@@ -229,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_out("launch", scenario)
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
-    install_signal_handlers()
+    stop.check()
 
     dash: Dashboard | None = None
     if console.is_terminal and not args.no_dashboard:
@@ -309,9 +324,6 @@ def run(args: argparse.Namespace) -> int:
         except FleetFailure as exc:
             errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
-        except Terminated:
-            errors.print("launch: terminated (SIGTERM); every process stopped")
-            return 128 + signal.SIGTERM
     summary = run_summary(
         scenario=scenario.name,
         controller=config.controller,
@@ -342,6 +354,7 @@ def run(args: argparse.Namespace) -> int:
     for entry, it in zip(summary["iterations"], result.iterations, strict=True):
         entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
         entry["restarts"] = fleet.restarts_in(it.q)
+        entry["commands_missing"] = fleet.commands_missing.get(it.q, 0)
     path = write_summary(out, summary)
     console.print(phi_table(result.iterations, f"{scenario.name}: {config.controller} (launch)"))
     console.print(
@@ -351,4 +364,5 @@ def run(args: argparse.Namespace) -> int:
     )
     console.print(f"summary: {path}")
     finish(console, out, make_report=args.report)
+    stop.check()  # a signal after the last iteration: the run is complete, and stopped
     return EXIT_OK

@@ -109,6 +109,7 @@ class PlantEmulator:
         self.got = [False] * self.n
         self.count = 0
         self.deadline: Deadline | None = None
+        self.waited_again = False  # the open slot's deadline was restarted after a stall
         self.t0 = 0.0
         self.held_total = 0
         # Relay: the plans of the open slot that have reached the plant, the newest plan
@@ -234,11 +235,33 @@ class PlantEmulator:
             waits.append(max(0.0, due - time.monotonic()))
         return min(waits) if waits else None
 
+    def deadline_due(self) -> bool:
+        """The open slot's wait is over: `tick` will close it, holding what is missing.
+
+        Lockstep: a deadline found more than half a wait after it passed was not waited
+        for — the plant was not running (paused with SIGSTOP, or starved of CPU), and the
+        states it published last may not even have left it — so the wait starts again,
+        once per slot: the agents get `cmd_timeout` of a running plant to answer."""
+        if not (self.active and self.deadline is not None and self.deadline.passed()):
+            return False
+        if self.realtime or self.waited_again or self.deadline.late() <= self.cmd_timeout / 2:
+            return True
+        log.info(
+            "iteration %d sample %d: the plant was stalled for %.2f s past its deadline; "
+            "waiting for the commands again",
+            self.q,
+            self.k,
+            self.deadline.late(),
+        )
+        self.waited_again = True
+        self.deadline = Deadline(self.cmd_timeout)
+        return False
+
     def tick(self) -> None:
         """Run what is due: real-time radio deliveries, a slot whose wait is over."""
         if self.realtime and self.relay is not None:
             self.relay.flush(time.monotonic())
-        if self.active and self.deadline is not None and self.deadline.passed():
+        if self.deadline_due():
             self._close()
 
     def _start(self, q: int) -> None:
@@ -258,7 +281,7 @@ class PlantEmulator:
         self.relay.start(q)
         self.k = -1
         self.plan_got = [False] * self.n
-        self.deadline = Deadline(self.cmd_timeout)
+        self.deadline, self.waited_again = Deadline(self.cmd_timeout), False
         early, self.early = self.early, {}
         for robot, (plan_q, payload) in sorted(early.items()):
             if plan_q == q:
@@ -316,6 +339,7 @@ class PlantEmulator:
                 self.deadline = Deadline(self.t0 + (k + 1) * self.scenario.dt - time.monotonic())
             else:
                 self.deadline = Deadline(self.cmd_timeout)
+            self.waited_again = False
         else:
             self.active = False
             self.deadline = None
@@ -405,8 +429,12 @@ def serve(args: argparse.Namespace) -> int:
         try:
             while not emulator.done:
                 event = events.get(emulator.timeout())
-                if event is not None:
+                # Every command that has arrived is read before a deadline can hold one:
+                # after a stall the queue holds what came meanwhile, and the deadline has
+                # passed too.
+                while event is not None and not emulator.done:
                     emulator.handle(event)
+                    event = events.get(0)
                 emulator.tick()
         finally:
             token.undeclare()

@@ -1,0 +1,248 @@
+"""Signals (issue 9, cases 2 and 9): a stop signal raises nothing where it lands — the main
+loop stops at its own next wait — so every SIGINT, SIGTERM and SIGHUP stops the fleet
+cleanly with exit 128 + n, every finished iteration stored and the run resumable; and a
+plant paused (SIGSTOP) for longer than --cmd-timeout reads the commands that came while it
+was stopped before its deadline can hold one."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from netutil import (
+    children_of,
+    group_members,
+    launch_argv,
+    line_starting,
+    running,
+    short_scenario,
+    summary,
+)
+
+from fleetlink.session import EventQueue
+from fleetlink.signals import Terminated, stop
+from ildmpc import wire
+from ildmpc.simulate import simulate
+from runstore.store import IterationStore
+
+TIMEOUT = 240  # seconds: bounds a broken run; never asserted
+# Generous waits (never what a test asserts) for a machine shared by several engineers.
+WAITS = ["--plan-timeout", "30", "--stall-timeout", "60"]
+
+
+@pytest.fixture
+def stop_handlers() -> Iterator[None]:
+    """The stop handlers in this process, and the process's own handlers back afterwards."""
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous[signal.SIGHUP] = signal.getsignal(signal.SIGHUP)
+    stop.clear()
+    stop.install()
+    try:
+        yield
+    finally:
+        stop.clear()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+# --------------------------------------------------------------------------- in process
+
+
+def test_a_signal_during_a_decode_is_not_taken_for_a_malformed_message(
+    stop_handlers: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The SIGTERM lands inside msgpack: the message still decodes, and the main loop's
+    next wait stops the process."""
+    payload = wire.encode_control(3, wire.STOP, reason="test")
+    unpack = wire.msgpack.unpackb
+
+    def unpack_with_a_signal(*args: object, **kwargs: object) -> object:
+        signal.raise_signal(signal.SIGTERM)
+        return unpack(*args, **kwargs)
+
+    monkeypatch.setattr(wire.msgpack, "unpackb", unpack_with_a_signal)
+    events = EventQueue()
+    assert wire.decode_control(payload).q == 3
+    with pytest.raises(Terminated) as stopped:
+        events.get(30.0)
+    assert stopped.value.exit_status == 128 + signal.SIGTERM
+
+
+def test_a_decoder_does_not_swallow_what_is_not_about_the_bytes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def broken(*args: object, **kwargs: object) -> object:
+        raise RuntimeError("not about the bytes")
+
+    monkeypatch.setattr(wire.msgpack, "unpackb", broken)
+    with pytest.raises(RuntimeError):
+        wire.decode_control(b"\x80")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_a_stop_signal_wakes_a_waiting_main_loop(stop_handlers: None, sig: int) -> None:
+    events = EventQueue()
+    timer = threading.Timer(0.2, os.kill, (os.getpid(), sig))
+    timer.start()
+    try:
+        with pytest.raises(Terminated) as stopped:
+            events.get(30.0)  # a missing wake-up: None after 30 s, and the test fails
+    finally:
+        timer.cancel()
+    assert stopped.value.signum == sig
+    with pytest.raises(Terminated):
+        events.get(0)  # and every later wait stops too
+
+
+# --------------------------------------------------------------------------- real fleets
+
+
+def stored_phis(out: Path) -> list[float]:
+    path = out / "memory.sqlite"
+    if not path.is_file():
+        return []
+    with IterationStore(path, readonly=True) as store:
+        return [it.phi for it in store.iterations()]
+
+
+def resumable(out: Path) -> bool:
+    """The run directory holds a launch that `resume` can continue."""
+    path = out / "memory.sqlite"
+    if not path.is_file():
+        return False
+    try:
+        with IterationStore(path, readonly=True) as store:
+            return isinstance(store.meta().get("launch_options"), dict)
+    except (sqlite3.Error, ValueError):
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_each_stop_signal_stops_the_fleet_and_the_run_resumes(tmp_path: Path, sig: int) -> None:
+    out = tmp_path / "run"
+    argv = launch_argv(out, "--samples", "20", "--iterations", "2", "--cmd-timeout", "30", *WAITS)
+    with running(argv) as proc:
+        line_starting(proc, "  iteration 0")
+        kids = children_of(proc.pid)
+        os.kill(proc.pid, sig)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == 128 + sig, stderr
+        assert "Traceback" not in stderr and f"stopped by {signal.Signals(sig).name}" in stderr
+        assert group_members(proc.pid) == [] and len(kids) == 6
+    before = stored_phis(out)
+    assert len(before) >= 1
+    resume = [*argv[:3], "resume", str(out), "--no-dashboard"]
+    with running(resume) as proc:
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == 0, stderr
+    expected = simulate(short_scenario("lane-change", 20), "ildmpc", 2)
+    assert stored_phis(out) == [it.phi for it in expected.iterations]
+    assert [it["phi"] for it in summary(out)["iterations"]] == stored_phis(out)
+
+
+def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
+    """Short runs, chained: launch, SIGTERM at a random moment, check the exit status, that
+    no process is left and that the store holds a prefix of the uninterrupted run; then
+    `resume` and SIGTERM again … 50 times, and the last resumed run to its end has the
+    uninterrupted run's Φ to the last bit."""
+    rng = random.Random(9)
+    common = ["--samples", "12", "--iterations", "2", "--robots", "3", "--cmd-timeout", "30"]
+    scenario_args = [*common, *WAITS]
+
+    started = time.monotonic()
+    reference = tmp_path / "reference"
+    with running(launch_argv(reference, *scenario_args)) as proc:
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == 0, stderr
+    duration = time.monotonic() - started
+    expected = stored_phis(reference)
+    assert len(expected) == 4  # 2 initial runs, 2 learning iterations
+
+    hits, outcomes, runs = 0, {"stopped": 0, "before the handler": 0, "finished": 0}, 0
+    out: Path | None = None
+    for attempt in range(150):  # bounded: each attempt is one process
+        if hits == 50:
+            break
+        if out is not None and resumable(out) and len(stored_phis(out)) < len(expected):
+            argv = [*launch_argv(out)[:3], "resume", str(out), "--no-dashboard"]
+        else:
+            runs += 1
+            out = tmp_path / f"run{runs}"
+            argv = launch_argv(out, *scenario_args)
+        before = stored_phis(out)
+        with running(argv) as proc:
+            try:
+                proc.wait(timeout=rng.uniform(0.0, duration))
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGTERM)
+                hits += 1
+            _, stderr = proc.communicate(timeout=TIMEOUT)
+            assert group_members(proc.pid) == [], f"attempt {attempt}: a process was left"
+        after = stored_phis(out)
+        assert after[: len(before)] == before, f"attempt {attempt}: a stored iteration changed"
+        assert after == expected[: len(after)], f"attempt {attempt}: {after} vs {expected}"
+        if proc.returncode == 128 + signal.SIGTERM:
+            outcomes["stopped"] += 1
+            assert "Traceback" not in stderr and "stopped by SIGTERM" in stderr, stderr
+        elif proc.returncode == -signal.SIGTERM:
+            # Before the interpreter ran the first line of __main__: the default action,
+            # and nothing was started or written yet.
+            outcomes["before the handler"] += 1
+            assert after == before
+        else:
+            assert proc.returncode == 0, (attempt, proc.returncode, stderr)
+            outcomes["finished"] += 1
+            assert after == expected
+    assert hits == 50, outcomes
+    print(f"50 SIGTERMs over {runs} runs: {outcomes}; the uninterrupted run took {duration:.1f} s")
+
+    # The last run, resumed to its end without a signal: the uninterrupted run's Φ.
+    assert out is not None
+    if resumable(out) and len(stored_phis(out)) < len(expected):
+        argv = [*launch_argv(out)[:3], "resume", str(out), "--no-dashboard"]
+    elif not resumable(out):
+        argv = launch_argv(out := tmp_path / "last", *scenario_args)
+    else:
+        argv = []
+    if argv:
+        with running(argv) as proc:
+            _, stderr = proc.communicate(timeout=TIMEOUT)
+            assert proc.returncode == 0, stderr
+    assert stored_phis(out) == expected
+    assert [it["phi"] for it in summary(out)["iterations"]] == expected
+
+
+# --------------------------------------------------------------------------- a paused plant
+
+
+def test_a_paused_plant_reads_the_commands_that_came_meanwhile_before_holding_one(
+    tmp_path: Path,
+) -> None:
+    """SIGSTOP the plant for four times --cmd-timeout while the agents send their
+    commands: once continued, it reads them (none is held) and the run is `simulate`'s."""
+    out = tmp_path / "run"
+    argv = launch_argv(out, "--samples", "40", "--iterations", "1", "--cmd-timeout", "0.5")
+    with running([*argv, *WAITS]) as proc:
+        line_starting(proc, "  iteration 0")
+        (plant,) = [pid for pid, cmd in children_of(proc.pid) if " -m plant " in cmd]
+        for _ in range(3):  # three pauses, so that at least one falls inside an iteration
+            os.kill(plant, signal.SIGSTOP)
+            time.sleep(2.0)
+            os.kill(plant, signal.SIGCONT)
+            time.sleep(0.1)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == 0, stderr
+    s = summary(out)
+    assert [it["held_commands"] for it in s["iterations"]] == [0] * len(s["iterations"])
+    expected = simulate(short_scenario("lane-change", 40), "ildmpc", 1)
+    got = [it["phi"] for it in s["iterations"]]
+    np.testing.assert_array_equal(got, [it.phi for it in expected.iterations])
