@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 from ildmpc.formation import GRAPHS, scale_formation
 from ildmpc.iteration import CONTROLLERS
-from ildmpc.scenario import Scenario, ScenarioError, load_scenario
+from ildmpc.scenario import MAX_ROBOTS, MAX_SAMPLES, Scenario, ScenarioError, load_scenario
 
 DEFAULT_SCENARIO = "lane-change"
 
@@ -25,6 +26,25 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
     return value
+
+
+def whole_number_in(low: int, high: int) -> Callable[[str], int]:
+    """An argparse type: a whole number in [low, high] (the limits of ildmpc/scenario.py)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be {low} … {high:,}, got {value:,}")
+        return value
+
+    return parse
+
+
+robot_count = whole_number_in(1, MAX_ROBOTS)
+sample_count = whole_number_in(1, MAX_SAMPLES)
 
 
 def non_negative_int(text: str) -> int:
@@ -53,9 +73,9 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
     )
     parser.add_argument(
         "--robots",
-        type=positive_int,
+        type=robot_count,
         default=None,
-        help="build a formation of N robots of the scenario's kind",
+        help=f"build a formation of N robots of the scenario's kind (N ≤ {MAX_ROBOTS:,})",
     )
     parser.add_argument(
         "--graph",
@@ -64,13 +84,13 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
         help="the generated formation's graph (default: ring with chords)",
     )
     parser.add_argument(
-        "--graph-seed", type=int, default=0, help="seed of a random-geometric graph"
+        "--graph-seed", type=non_negative_int, default=0, help="seed of a random-geometric graph"
     )
     parser.add_argument(
         "--samples",
-        type=positive_int,
+        type=sample_count,
         default=None,
-        help="samples per iteration T, for short runs (default: the scenario's)",
+        help=f"samples per iteration T ≤ {MAX_SAMPLES:,}, for short runs (default: the scenario's)",
     )
     parser.add_argument(
         "--nominal", action="store_true", help="switch uncertainty and disturbance off"
@@ -112,6 +132,18 @@ def shorten(scenario: Scenario, samples: int | None) -> Scenario:
             f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
         )
     return replace(scenario, samples=samples)
+
+
+def run_directory(path: Path, option: str = "--out") -> Path:
+    """`path` as a run directory: one that is there, or can be made — not a file, and not
+    under a file (checked before anything is written)."""
+    for place in (path, *path.parents):
+        if place.is_dir():
+            break
+        if place.exists() or place.is_symlink():
+            what = "is" if place == path else f"is under {place}, which is"
+            raise BadInput(f"{option}: {path} {what} not a directory")
+    return path
 
 
 def default_out(command: str, scenario: Scenario) -> Path:

@@ -25,7 +25,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
-from fleetlink.options import non_negative_int, positive_int, scenario_from_args
+from fleetlink.options import non_negative_int, robot_count, sample_count, scenario_from_args
 from fleetlink.signals import Terminated, stop
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
@@ -297,11 +297,11 @@ def configure_child_logging(role: str, verbosity: int) -> None:
 def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     """The scenario options a child gets from the orchestrator, so both build the same one."""
     parser.add_argument("--scenario", required=True, help="a built-in name or a TOML file")
-    parser.add_argument("--robots", type=positive_int, default=None)
+    parser.add_argument("--robots", type=robot_count, default=None)
     parser.add_argument("--graph", choices=GRAPHS, default=None)
     parser.add_argument("--graph-seed", type=non_negative_int, default=0)
     parser.add_argument("--nominal", action="store_true")
-    parser.add_argument("--samples", type=positive_int, default=None)
+    parser.add_argument("--samples", type=sample_count, default=None)
 
 
 def child_scenario(args: argparse.Namespace) -> Scenario:

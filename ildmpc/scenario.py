@@ -10,6 +10,7 @@ boundary; everything past `load_scenario` is a frozen dataclass.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -22,6 +23,19 @@ from numpy.typing import NDArray
 
 PATH_KINDS = ("lane-change", "circle", "line")
 FloatArray = NDArray[np.float64]
+
+# Upper limits, checked before anything is built from a number (README: "Limits").
+# Robots: each is an OS process in a launch; 200 have been run here (benchmarks/scale-200).
+MAX_ROBOTS = 1000
+# Samples per iteration: a robot's iteration must fit in one memory reply of the wire
+# (ildmpc.wire.MAX_PAYLOAD, 1 MiB: T = 10 000 is about 0.7 MB).
+MAX_SAMPLES = 10_000
+# A scenario file: room for a 1,000-robot adjacency matrix (about 3 bytes an entry) and a
+# table per robot; read no further than this.
+MAX_FILE_BYTES = 4 << 20
+# Tables and arrays inside one another: a scenario needs 5 (robots, a robot, its
+# disturbance table, a row); deeper is a mistake, and far deeper exhausts the parser.
+MAX_NESTING = 16
 
 
 class ScenarioError(ValueError):
@@ -177,16 +191,54 @@ def resolve_scenario_path(name_or_file: str) -> Path:
 
 def load_scenario(name_or_file: str) -> Scenario:
     path = resolve_scenario_path(name_or_file)
+    return scenario_from_dict(read_toml(path), source=str(path))
+
+
+def read_toml(path: Path, *, max_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
+    """A TOML file's tables, or ScenarioError naming the file: one that cannot be read, is
+    larger than `max_bytes` (checked before reading it), is not UTF-8 text, is not TOML,
+    or nests deeper than MAX_NESTING."""
     source = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as file:
+            size = os.fstat(file.fileno()).st_size
+            if size > max_bytes:
+                raise ScenarioError(
+                    source, "file", f"{size:,} bytes is more than the limit of {max_bytes:,}"
+                )
+            raw = file.read(max_bytes + 1)  # a file that grows meanwhile is still bounded
     except OSError as exc:
         raise ScenarioError(source, "file", exc.strerror or str(exc)) from None
+    if len(raw) > max_bytes:
+        raise ScenarioError(source, "file", f"more than the limit of {max_bytes:,} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            source, "file", f"not UTF-8 text (byte {exc.start}); a scenario is a TOML file"
+        ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, "toml", str(exc)) from None
-    return scenario_from_dict(data, source=source)
+    except RecursionError:  # the parser recurses once per level
+        raise ScenarioError(source, "toml", f"nested deeper than {MAX_NESTING} levels") from None
+    if _depth(data) > MAX_NESTING:
+        raise ScenarioError(source, "toml", f"nested deeper than {MAX_NESTING} levels")
+    return data
+
+
+def _depth(value: Any) -> int:
+    """Levels of tables and arrays (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, level = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, level)
+            if level <= MAX_NESTING:  # deeper is refused anyway: stop counting there
+                children = item.values() if isinstance(item, dict) else item
+                stack.extend((child, level + 1) for child in children)
+    return deepest
 
 
 class _Reader:
@@ -343,6 +395,8 @@ def _adjacency(reader: _Reader) -> NDArray[np.int64]:
     n = len(rows)
     if n < 2:
         raise reader.fail("adjacency", "needs at least two robots")
+    if n > MAX_ROBOTS:
+        raise reader.fail("adjacency", f"{n:,} robots is more than the limit of {MAX_ROBOTS:,}")
     for i, row in enumerate(rows):
         if len(row) != n:
             raise reader.fail(f"adjacency[{i + 1}]", f"must have {n} entries, got {len(row)}")
@@ -403,6 +457,8 @@ def scenario_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Sc
         raise top.fail("description", "must be a string")
     dt = top.number("dt", positive=True)
     samples = top.integer("samples", minimum=2)
+    if samples > MAX_SAMPLES:
+        raise top.fail("samples", f"must be ≤ {MAX_SAMPLES:,}, got {samples:,}")
     horizon = top.integer("horizon", minimum=1)
     if horizon > samples:
         raise top.fail("horizon", f"must be ≤ samples ({samples}), got {horizon}")

@@ -272,6 +272,7 @@ class Fleet:
         self.endpoint = ""
         self.session: zenoh.Session | None = None
         self._declared: list = []
+        self._drains: list[threading.Thread] = []  # the threads that feed states and commands
         self._control: zenoh.Publisher | None = None
         self._phase = "start-up"
         self._sample_ms: list[float] = []
@@ -371,7 +372,7 @@ class Fleet:
         for tag in (STATE, CMD):
             sub = s.declare_subscriber(keys.robots(tag), zenoh.handlers.FifoChannel(1 << 16))
             self._declared.append(sub)
-            ev.drain(tag, sub)
+            self._drains.append(ev.drain(tag, sub))
         self._control = s.declare_publisher(keys.control, congestion_control=_BLOCK)
         self._declared.append(self._control)
         self._declared.append(s.liveliness().declare_token(keys.alive("orchestrator")))
@@ -789,12 +790,20 @@ class Fleet:
                 self._control.put(
                     encode_control(0, ABORT, reason="orchestrator stopping", auth=self.auth)
                 )
-        _reap(everyone)
+        # Stopping on a signal: the children stop on theirs too (at their next wait, like
+        # this process), also those still starting up, which never saw the abort.
+        _reap(everyone, wait_first=not stop.requested)
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()
         self._declared = []
         self._control = None
+        # Their channels are closed now: let them end before the interpreter does (a thread
+        # still inside Zenoh when Python finalizes aborted the process: "FATAL: exception
+        # not rethrown", seen once in 50 SIGTERMs).
+        for thread in self._drains:
+            thread.join(timeout=5.0)
+        self._drains = []
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -808,9 +817,10 @@ def _how(code: int) -> str:
     )
 
 
-def _reap(children: list[Child], grace: float = 3.0) -> None:
-    """Wait a moment for children to exit by themselves, then SIGTERM, then SIGKILL."""
-    deadline = Deadline(grace / 2)
+def _reap(children: list[Child], grace: float = 3.0, *, wait_first: bool = True) -> None:
+    """Wait a moment for children to exit by themselves (if `wait_first`), then SIGTERM,
+    then SIGKILL."""
+    deadline = Deadline(grace / 2 if wait_first else 0.0)
     for c in children:
         with suppress(subprocess.TimeoutExpired):
             c.proc.wait(timeout=deadline.left())

@@ -23,6 +23,7 @@ from fleetlink.options import (
     default_out,
     non_negative_int,
     positive_seconds,
+    run_directory,
 )
 from fleetlink.session import (
     EXIT_FAILURE,
@@ -241,7 +242,7 @@ def _run(args: argparse.Namespace) -> int:
     radio = radio_from_args(args, scenario)
     apply_supervision(args, config)
     resuming = bool(getattr(args, "resume", False))  # orchestrator/resume.py
-    out = args.out or default_out("launch", scenario)
+    out = run_directory(args.out or default_out("launch", scenario))
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     stop.check()
