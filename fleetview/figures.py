@@ -18,7 +18,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 from matplotlib import colors as mcolors
 from matplotlib.axes import Axes
@@ -27,6 +26,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from fleetview.plane import robot_colours, world_positions
 from ildmpc.memory import INITIAL, LEARNING, FloatArray, Iteration, RobotTrajectory
 from ildmpc.scenario import Scenario
 
@@ -105,16 +105,6 @@ def label(it: Iteration) -> str:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def robot_colours(n: int) -> list[str]:
-    """One colour per robot, the same in every figure and for every fleet size: tab10's
-    ten, then their light partners from tab20, then round again."""
-    strong = matplotlib.colormaps["tab10"]
-    pairs = matplotlib.colormaps["tab20"]
-    palette = [mcolors.to_hex(strong(k)) for k in range(10)]
-    palette += [mcolors.to_hex(pairs(2 * k + 1)) for k in range(10)]
-    return [palette[i % len(palette)] for i in range(n)]
 
 
 def shades(colour: str, count: int, lightest: float = 0.75) -> list[tuple[float, ...]]:
@@ -522,24 +512,6 @@ def solve_time(data: RunData, path: Path) -> Path:
 
 
 # --------------------------------------------------------------------------- Figs. 8/14
-
-
-def travel_angle(scenario: Scenario, i: int, rho: FloatArray) -> FloatArray:
-    """Heading of robot i's direction of travel along its path (ρ may run backwards)."""
-    robot = scenario.robots[i]
-    angle = robot.path.tangent_angle(rho)
-    return angle + np.pi if robot.rho_rate < 0 else angle
-
-
-def world_positions(
-    scenario: Scenario, i: int, r: RobotTrajectory
-) -> tuple[FloatArray, FloatArray]:
-    """Γ_i(ρ_i) displaced by the error (x_i, y_i) rotated into the path's travel frame."""
-    px, py = scenario.robots[i].path.point(r.rho)
-    phi_t = travel_angle(scenario, i, r.rho)
-    c, s = np.cos(phi_t), np.sin(phi_t)
-    ex, ey = r.x[:, 0], r.x[:, 1]
-    return px + c * ex - s * ey, py + s * ex + c * ey
 
 
 SNAPSHOT_MARKERS = ("o", "s", "^", "v", "D")

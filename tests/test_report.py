@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from matplotlib import image
 
-from fleetview.figures import RunData, world_positions
+from fleetview.figures import RunData
+from fleetview.plane import world_positions
 from fleetview.report import FIGURE_DIR, FIGURES, REPORT
 from ildmpc.scenario import load_scenario
 from orchestrator.cli import main
