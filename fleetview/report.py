@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from fleetlink.options import BadInput
+from fleetlink.options import BadInput, shorten
 from fleetview import figures
 from fleetview.figures import RunData, label
 from ildmpc.memory import Iteration
 from ildmpc.metrics import overshoot, settling_time
-from ildmpc.scenario import Scenario
+from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.summary import iteration_summary
 from runstore.store import FILENAME, IterationStore, StoreError, scenario_from_meta
 
@@ -100,7 +100,9 @@ def load_run(run_dir: Path) -> Run:
         raise BadInput(f"{store_path}: no finished iteration yet")
     try:
         scenario = scenario_from_meta(meta, where=str(store_path))
-    except StoreError as exc:
+        if isinstance(meta.get("samples"), int):  # a short run (--samples)
+            scenario = shorten(scenario, meta["samples"])
+    except (StoreError, ScenarioError) as exc:
         raise BadInput(str(exc)) from None
     if problem := _check_shapes(iterations, scenario, store_path):
         raise BadInput(problem)

@@ -30,7 +30,7 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
-# command -> module: the views (report, watch) live in fleetview, the rest here.
+# command -> module: the views (report, watch, export) live in fleetview, the rest here.
 COMMANDS = {
     "simulate": "orchestrator.simulate",
     "compare": "orchestrator.compare",
@@ -38,6 +38,7 @@ COMMANDS = {
     "experiment": "orchestrator.experiment",
     "report": "fleetview.report",
     "watch": "fleetview.watch",
+    "export": "fleetview.export",
     "resume": "orchestrator.resume",
 }
 
