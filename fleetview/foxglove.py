@@ -64,6 +64,7 @@ from foxglove.messages import (
     Timestamp,
     Vector3,
 )
+from rich.console import Console
 
 from fleetlink.options import BadInput
 from fleetview.plane import desired_path, robot_colours, world_pose
@@ -676,6 +677,33 @@ class FoxgloveBridge:
         counters["messages_rejected"] += int(msg.rejected)
         counters["states_predicted"] += int(msg.predicted)
         counters["failed_solves"] += int(failed(msg.status))
+
+
+def bridge_from_args(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    *,
+    run_id: str,
+    out: Path | None = None,
+    authoritative: bool = False,
+) -> FoxgloveBridge | None:
+    """The bridge `--foxglove` / `--record` ask for (None for neither); says where it is."""
+    record = record_path(out) if out is not None and getattr(args, "record", False) else None
+    if args.foxglove is None and record is None:
+        return None
+    bridge = FoxgloveBridge(
+        scenario,
+        run_id=run_id,
+        address=args.foxglove,
+        record=record,
+        authoritative=authoritative,
+        linger=args.foxglove_linger,
+    )
+    if bridge.url is not None:
+        Console(soft_wrap=True, highlight=False).print(f"foxglove: {bridge.url} (read-only)")
+    if record is not None:
+        Console(soft_wrap=True, highlight=False).print(f"recording: {record}")
+    return bridge
 
 
 # --------------------------------------------------------------------------- the layout

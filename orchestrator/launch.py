@@ -34,6 +34,7 @@ from fleetlink.session import (
     install_signal_handlers,
 )
 from fleetview.dashboard import Dashboard, FleetMonitor
+from fleetview.foxglove import add_foxglove_options, bridge_from_args
 from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
 from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
@@ -186,6 +187,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="seconds without a new state before the run counts as hung",
     )
     add_supervision_options(p)
+    add_foxglove_options(p, launch=True)
     p.set_defaults(run=run)
 
 
@@ -241,15 +243,21 @@ def run(args: argparse.Namespace) -> int:
         )
         dash = Dashboard(monitor, console, footer="Ctrl-C stops the run")
     subscription = None
+    bridge, bridged = None, None  # the Foxglove bridge (--foxglove, --record) and its feed
 
     def ready(endpoint: str) -> None:
-        nonlocal subscription
+        nonlocal subscription, bridged
         console.print(f"router: {endpoint} (run id {config.run_id})")
         if dash is not None:  # the fleet's own session is open now; the dashboard only listens
             subscription = subscribe(fleet.session, fleet.keys, dash.put)
             dash.start()
+        if bridge is not None:  # it only listens too; it may wait for a viewer before spawning
+            bridged = subscribe(fleet.session, fleet.keys, bridge.put)
+            bridge.wait_for_client(args.foxglove_wait)
 
     def progress(it: Iteration) -> None:
+        if bridge is not None:
+            bridge.iteration_finished(it)
         if dash is not None:
             dash.iteration_finished(it)  # the orchestrator's Φ, authoritative
         else:
@@ -291,6 +299,7 @@ def run(args: argparse.Namespace) -> int:
             config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
+        bridge = bridge_from_args(args, scenario, run_id=config.run_id, out=out, authoritative=True)
         try:
             try:
                 result = fleet.run(
@@ -304,6 +313,10 @@ def run(args: argparse.Namespace) -> int:
                     dash.stop()  # leaves the last frame on the screen
                 if subscription is not None:
                     subscription.close()
+                if bridged is not None:
+                    bridged.close()
+                if bridge is not None:
+                    bridge.close()
         except ListenError as exc:
             raise BadInput(f"--listen: {exc}") from None
         except FleetFailure as exc:
