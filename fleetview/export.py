@@ -96,8 +96,10 @@ def export_foxglove(scenario: Scenario, iterations: list[Iteration], target: Pat
     channels = FleetChannels(scenario, context)
     try:
         with foxglove.open_mcap(part, allow_overwrite=True, context=context):
+            channels.run("running")
             for it in iterations:
                 channels.stored_iteration(it)
+            channels.run("ended")
         channels.close()
         os.replace(part, target)
     finally:

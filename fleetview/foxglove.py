@@ -9,6 +9,7 @@ iterations follow each other and a live view, a recording and an export line up.
 
 | topic | schema | one message per |
 |---|---|---|
+| `/run` | JSON `{status, scenario, robots, samples, dt}` | start (`running`) and end (`ended`) |
 | `/iteration` | JSON `{q, kind, controller, params}` | iteration (at sample 0) |
 | `/phi` | JSON `{q, kind, controller, phi, phi_per_robot}` | iteration (at sample T) |
 | `/robot<i>/state` | JSON `{q, k, x, y, theta, rho}`: the error state | state |
@@ -116,6 +117,15 @@ def _object(properties: dict[str, Any], required: Iterable[str] | None = None) -
 
 
 _INT, _NUM, _STR = {"type": "integer"}, {"type": "number"}, {"type": "string"}
+RUN_SCHEMA = _object(
+    {
+        "status": {"enum": ["running", "ended"]},
+        "scenario": _STR,
+        "robots": _INT,
+        "samples": _INT,
+        "dt": _NUM,
+    }
+)
 ITERATION_SCHEMA = _object(
     {"q": _INT, "kind": _STR, "controller": _STR, "params": {"type": "object"}}
 )
@@ -195,6 +205,8 @@ class FleetChannels:
             )
             return foxglove.Channel(topic, schema=named, message_encoding="json", context=context)
 
+        self.last_ns = 0  # the latest log time so far
+        self.run_ch = json_channel("/run", "Run", RUN_SCHEMA)
         self.iteration_ch = json_channel("/iteration", "Iteration", ITERATION_SCHEMA)
         self.phi_ch = json_channel("/phi", "Phi", PHI_SCHEMA)
         self.state_ch = [json_channel(f"/{robot_name(i)}/state", "State", STATE_SCHEMA) for i in n]
@@ -210,6 +222,7 @@ class FleetChannels:
     @property
     def all(self) -> list[Any]:
         return [
+            self.run_ch,
             self.iteration_ch,
             self.phi_ch,
             *self.state_ch,
@@ -233,7 +246,22 @@ class FleetChannels:
 
     def time_ns(self, q: int, k: int) -> int:
         """Sample k of iteration q on the run's timeline (ns from 0)."""
-        return (q * (self.samples + 1) + k) * self.dt_ns
+        t = (q * (self.samples + 1) + k) * self.dt_ns
+        self.last_ns = max(self.last_ns, t)
+        return t
+
+    def run(self, status: str) -> None:
+        """The run's status: `running` when logging starts, `ended` after its last message
+        (a live client that sees `ended` has had everything before it)."""
+        s = self.scenario
+        message = {
+            "status": status,
+            "scenario": s.name,
+            "robots": s.n,
+            "samples": s.samples,
+            "dt": s.dt,
+        }
+        self.run_ch.log(message, log_time=self.last_ns)
 
     # ------------------------------------------------------------------ messages
 
@@ -541,6 +569,7 @@ class FoxgloveBridge:
             self._finish()
             raise
         self.url = None if self.server is None else f"ws://{address[0]}:{self.server.port}"
+        self.channels.run("running")
         self._thread = threading.Thread(target=self._fold, name="foxglove bridge", daemon=True)
         self._thread.start()
 
@@ -570,6 +599,7 @@ class FoxgloveBridge:
     def close(self) -> None:
         self._queue.put(None)
         self._thread.join(timeout=60.0)
+        self.channels.run("ended")
         if self.server is not None and self.linger > 0:
             with self._clients.changed:
                 self._clients.changed.wait_for(lambda: not self._clients.subscribed, self.linger)
@@ -782,3 +812,17 @@ def layout(robots: int) -> fl.Layout:
 def layout_json(robots: int) -> str:
     """The layout as the file in deploy/ holds it (indented, for review)."""
     return json.dumps(json.loads(layout(robots).to_json()), indent=2, ensure_ascii=False) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m fleetview.foxglove --layout FILE [--robots N]`: write the layout file."""
+    parser = argparse.ArgumentParser(prog="python -m fleetview.foxglove", description=main.__doc__)
+    parser.add_argument("--layout", type=Path, required=True, metavar="FILE")
+    parser.add_argument("--robots", type=int, default=5, metavar="N")
+    args = parser.parse_args(argv)
+    args.layout.write_text(layout_json(args.robots), encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """`watch`: the live dashboard, attached read-only to a running fleet.
 
-    python -m orchestrator watch --connect tcp/127.0.0.1:PORT [--run-id ID]
+    python -m orchestrator watch --connect tcp/127.0.0.1:PORT [--run-id ID] [--foxglove PORT]
 
 It opens its own Zenoh session in client mode (multicast scouting and gossip off),
 waits for the router and for a run's orchestrator (the only run on that router, unless
@@ -15,6 +15,9 @@ The wire carries no description of the scenario, so watch builds it from the sam
 options `launch` got (`--scenario`, `--robots`, `--nominal`, `--samples`, `--controller`,
 `--iterations`; the defaults are launch's). `subscribe` is also what `launch` calls to
 show the dashboard in-process (see fleetview/dashboard.py).
+
+`--foxglove [HOST:]PORT` also serves what it hears to Foxglove (fleetview/foxglove.py),
+on 127.0.0.1 unless a host is given, Φ computed from the states as the dashboard does.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from fleetlink.session import (
     zenoh_config,
 )
 from fleetview.dashboard import FINISHED, Dashboard, FleetMonitor
+from fleetview.foxglove import add_foxglove_options, bridge_from_args
 from ildmpc import wire
 from ildmpc.iteration import CONTROLLERS
 from ildmpc.scenario import Scenario
@@ -98,6 +102,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="HZ",
         help="screen refreshes per second (default 4)",
     )
+    add_foxglove_options(p)
     p.set_defaults(run=run)
 
 
@@ -204,6 +209,14 @@ def choose_run(session: zenoh.Session, endpoint: str, deadline: float) -> str:
 # --------------------------------------------------------------------------- the command
 
 
+def _both(*sinks: Callable[..., None]) -> Callable[..., None]:
+    def sink(*event: Any) -> None:
+        for each in sinks:
+            each(*event)
+
+    return sink
+
+
 def run(args: argparse.Namespace) -> int:
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise BadInput(f"--zenoh-config: {args.zenoh_config}: no such file")
@@ -247,7 +260,9 @@ def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> in
             refresh_per_second=args.refresh,
             footer="watching read-only · Ctrl-C detaches (the run goes on)",
         )
-        subscription = subscribe(session, Keys(run_id), dash.put)
+        bridge = bridge_from_args(args, scenario, run_id=run_id)  # --foxglove: Φ from states
+        sink = dash.put if bridge is None else _both(dash.put, bridge.put)
+        subscription = subscribe(session, Keys(run_id), sink)
         try:
             with dash:
                 while not dash.wait(0.25):
@@ -255,5 +270,7 @@ def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> in
                         raise ConnectionError(f"no run {run_id} on {args.connect}")
         finally:
             subscription.close()
+            if bridge is not None:
+                bridge.close()
     console.print(f"watch: run {run_id} {monitor.status} ({monitor.reason})", highlight=False)
     return EXIT_OK if monitor.status == FINISHED else EXIT_FAILURE

@@ -1,0 +1,389 @@
+"""Foxglove, MCAP and ROS 2: the live bridge against a real launch, the exporter against
+real stores, the ROS 2 profile against an independent CDR encoder (rosbags).
+
+The networked test starts a real `launch` (router, plant, an agent per robot) on free
+loopback ports and talks to its Foxglove server with a plain `websockets` client speaking
+`foxglove.sdk.v1`; its process group is killed when the test leaves, passed or failed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import struct
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+from netutil import PATIENT, REPO, launch_argv, line_starting, running, short_scenario, summary
+from rosbags.typesys import Stores, get_typestore
+from websockets.sync.client import connect
+
+from fleetview import export
+from fleetview.foxglove import COUNTERS, layout_json
+from fleetview.plane import world_pose
+from ildmpc.formation import scale_formation
+from ildmpc.memory import Iteration
+from ildmpc.scenario import Scenario
+from ildmpc.simulate import simulate
+from orchestrator import cli
+from runstore.store import IterationStore
+
+# Bounds on a broken test's run time on a shared machine; never what a test asserts.
+PATIENCE = 120.0
+ROBOTS, SAMPLES, LEARNING = 3, 12, 1
+
+
+def topics_for(n: int) -> set[str]:
+    """Every topic of the Foxglove profile, spelled out independently of the module."""
+    per_robot = {f"/robot{i}/{what}" for i in range(1, n + 1) for what in ("state", "pose")}
+    per_robot |= {f"/robot{i}/{what}" for i in range(1, n + 1) for what in ("command", "radio")}
+    return per_robot | {"/run", "/iteration", "/phi", "/tf", "/scene/paths", "/scene/formation"}
+
+
+def schema_of(topic: str) -> str:
+    if topic.endswith("/pose"):
+        return "foxglove.PoseInFrame"
+    if topic == "/tf":
+        return "foxglove.FrameTransforms"
+    if topic.startswith("/scene/"):
+        return "foxglove.SceneUpdate"
+    last = topic.rsplit("/", 1)[1]
+    return f"ildmpc.{last.capitalize()}"
+
+
+def stored(out: Path) -> list[Iteration]:
+    with IterationStore(out / "memory.sqlite", readonly=True) as store:
+        return store.iterations()
+
+
+# --------------------------------------------------------------------------- a WS client
+
+
+class FoxgloveClient:
+    """A client of the Foxglove WebSocket protocol: subscribes to every advertised channel
+    and keeps each message (log time, payload) by topic, until `/run` says `ended`."""
+
+    def __init__(self, url: str) -> None:
+        self.ws = connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE)
+        self.channels: dict[int, dict[str, Any]] = {}
+        self.messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+        self._by_subscription: dict[int, str] = {}
+
+    def subscribe_all(self) -> None:
+        while not self.channels:
+            frame = self.ws.recv(timeout=PATIENCE)
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op["op"] == "advertise":
+                    self.channels = {c["id"]: c for c in op["channels"]}
+        subscriptions = [{"id": n, "channelId": cid} for n, cid in enumerate(self.channels)]
+        for sub in subscriptions:
+            self._by_subscription[sub["id"]] = self.channels[sub["channelId"]]["topic"]
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+
+    def read_to_the_end(self) -> None:
+        while True:
+            frame = self.ws.recv(timeout=PATIENCE)
+            if isinstance(frame, str):
+                continue  # status, advertise of nothing new, …
+            assert frame[0] == 1, f"unexpected binary opcode {frame[0]}"  # message data
+            sub, log_time = struct.unpack_from("<IQ", frame, 1)
+            topic = self._by_subscription[sub]
+            self.messages[topic].append((log_time, bytes(frame[13:])))
+            if topic == "/run" and json.loads(frame[13:])["status"] == "ended":
+                return
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def json(self, topic: str) -> list[dict[str, Any]]:
+        return [json.loads(payload) for _, payload in self.messages[topic]]
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def assert_states_and_commands(
+    got: dict[str, list[dict[str, Any]]], iterations: list[Iteration], samples: int
+) -> None:
+    """Per robot: T+1 states and T commands per iteration, equal to the store's bit for bit."""
+    n = len(iterations[0].robots)
+    for i in range(n):
+        states = got[f"/robot{i + 1}/state"]
+        commands = got[f"/robot{i + 1}/command"]
+        assert len(states) == len(iterations) * (samples + 1)
+        assert len(commands) == len(iterations) * samples
+        by_qk = {(m["q"], m["k"]): m for m in states}
+        cmd_by_qk = {(m["q"], m["k"]): m for m in commands}
+        assert len(by_qk) == len(states) and len(cmd_by_qk) == len(commands)  # no repeats
+        for it in iterations:
+            r = it.robots[i]
+            for k in range(samples + 1):
+                m = by_qk[(it.q, k)]
+                assert [m["x"], m["y"], m["theta"]] == r.x[k].tolist()
+                assert m["rho"] == float(r.rho[k])
+            for k in range(samples):
+                c = cmd_by_qk[(it.q, k)]
+                assert [c["u1"], c["u2"]] == r.u[k].tolist()
+                assert c["solve_ms"] == float(r.solve_ms[k])
+
+
+def assert_phi(got: list[dict[str, Any]], iterations: list[Iteration]) -> None:
+    assert [m["q"] for m in got] == [it.q for it in iterations]
+    for m, it in zip(got, iterations, strict=True):
+        assert m["phi_per_robot"] == it.phi_per_robot.tolist()
+        assert m["phi"] == it.phi
+        assert (m["kind"], m["controller"]) == (it.kind, it.controller)
+
+
+def read_mcap(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], Any]:
+    messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            messages[channel.topic].append((message.log_time, message.data))
+        stream.seek(0)
+        return messages, make_reader(stream).get_summary()
+
+
+def as_json(messages: dict[str, list[tuple[int, bytes]]]) -> dict[str, list[dict[str, Any]]]:
+    """The JSON topics' messages, decoded."""
+    return {
+        t: [json.loads(p) for _, p in ms]
+        for t, ms in messages.items()
+        if schema_of(t).startswith("ildmpc.")
+    }
+
+
+# --------------------------------------------------------------------------- live
+
+
+def test_foxglove_client_sees_every_channel_and_every_message_of_a_launch(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "run"
+    argv = launch_argv(
+        out,
+        *("--robots", str(ROBOTS), "--samples", str(SAMPLES), "--iterations", str(LEARNING)),
+        *("--foxglove", "0", "--foxglove-wait", str(PATIENCE), "--foxglove-linger", "30"),
+        "--record",
+        *PATIENT,
+    )
+    with running(argv) as proc:
+        url = line_starting(proc, "foxglove: ").split()[1]
+        assert url.startswith("ws://127.0.0.1:")
+        client = FoxgloveClient(url)
+        try:
+            client.subscribe_all()
+            client.read_to_the_end()
+        finally:
+            client.close()
+        stdout, stderr = proc.communicate(timeout=PATIENCE)
+    assert proc.returncode == 0, stderr
+
+    # Every channel, with its schema.
+    advertised = {c["topic"]: c for c in client.channels.values()}
+    assert set(advertised) == topics_for(ROBOTS)
+    for topic, c in advertised.items():
+        assert c["schemaName"] == schema_of(topic), topic
+        if c["encoding"] == "json":
+            assert c["schemaEncoding"] == "jsonschema"
+            assert json.loads(c["schema"])["type"] == "object"
+        else:
+            assert (c["encoding"], c["schemaEncoding"]) == ("protobuf", "protobuf")
+            assert len(c["schema"]) > 100  # a base64 FileDescriptorSet
+
+    # Exactly the messages the run produced: what the store holds, bit for bit.
+    iterations = stored(out)
+    scenario = scale_formation(short_scenario("lane-change", SAMPLES), ROBOTS)
+    q = len(iterations)
+    got = {t: client.json(t) for t in advertised if schema_of(t).startswith("ildmpc.")}
+    assert_states_and_commands(got, iterations, SAMPLES)
+    assert_phi(got["/phi"], iterations)
+    assert [m["q"] for m in got["/iteration"]] == [it.q for it in iterations]
+    assert len(client.messages["/tf"]) == q * (SAMPLES + 1) * ROBOTS
+    assert len(client.messages["/scene/formation"]) == q * (SAMPLES + 1)
+    assert len(client.messages["/scene/paths"]) == q
+    for i in range(1, ROBOTS + 1):
+        assert len(client.messages[f"/robot{i}/pose"]) == q * (SAMPLES + 1)
+        radio = got[f"/robot{i}/radio"]
+        assert len(radio) == q * (SAMPLES + 1)
+        assert all(set(COUNTERS) <= set(m) for m in radio)
+
+    # The bridge only listened: Φ is what the in-process run gives.
+    expected = simulate(scenario, "ildmpc", LEARNING)
+    assert [it["phi"] for it in summary(out)["iterations"]] == [
+        it.phi for it in expected.iterations
+    ]
+
+    # launch --record wrote the same channels as it went; they match an export of the store.
+    recorded, _ = read_mcap(out / "run.mcap")
+    target = tmp_path / "export.mcap"
+    export.export_foxglove(scenario, iterations, target)
+    exported, _ = read_mcap(target)
+    assert set(recorded) == set(exported) == topics_for(ROBOTS)
+    for topic in exported:
+        if topic.endswith(("/radio", "/command")) or topic == "/run":
+            continue  # live ones carry more (the agent's status; counts so far)
+        assert recorded[topic] == exported[topic], topic
+    assert "foxglove: ws://127.0.0.1:" in f"foxglove: {url}" and "recording:" in stdout
+
+
+# --------------------------------------------------------------------------- recorded
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Scenario]:
+    """A real store: `simulate` of 3 robots, T = 12 (2 DMPC runs + 2 learning)."""
+    out = tmp_path_factory.mktemp("sim") / "run"
+    argv = ["simulate", "--robots", str(ROBOTS), "--samples", str(SAMPLES), "--iterations", "2"]
+    assert cli.main([*argv, "--out", str(out)]) == 0
+    return out, scale_formation(short_scenario("lane-change", SAMPLES), ROBOTS)
+
+
+def test_export_writes_every_stored_iteration_bit_for_bit(
+    simulated: tuple[Path, Scenario], tmp_path: Path
+) -> None:
+    out, scenario = simulated
+    target = tmp_path / "run.mcap"
+    assert cli.main(["export", str(out), "--mcap", str(target)]) == 0
+    iterations = stored(out)
+    q, n, dt_ns = len(iterations), ROBOTS, round(scenario.dt * 1e9)
+    messages, summary_ = read_mcap(target)
+    assert set(messages) == topics_for(n)
+    counts = {t: len(ms) for t, ms in messages.items()}
+    for i in range(1, n + 1):
+        assert counts[f"/robot{i}/state"] == counts[f"/robot{i}/pose"] == q * (SAMPLES + 1)
+        assert counts[f"/robot{i}/command"] == q * SAMPLES
+        assert counts[f"/robot{i}/radio"] == q
+    assert counts["/phi"] == counts["/iteration"] == counts["/scene/paths"] == q
+    assert counts["/tf"] == q * (SAMPLES + 1) * n
+    assert counts["/run"] == 2
+    got = as_json(messages)
+    assert_states_and_commands(got, iterations, SAMPLES)
+    assert_phi(got["/phi"], iterations)
+    for i, r in enumerate(iterations[-1].robots):
+        last = got[f"/robot{i + 1}/radio"][-1]
+        assert {c: last[c] for c in COUNTERS} == {c: getattr(r, c) for c in COUNTERS}
+    # One timeline: sample k of iteration q at (q·(T+1) + k)·Δt; increasing per channel.
+    for topic, ms in messages.items():
+        times = [t for t, _ in ms]
+        if topic in ("/tf", "/run"):
+            assert times == sorted(times), topic
+        else:
+            assert all(a < b for a, b in itertools.pairwise(times)), topic
+    for (t, _), m in zip(messages["/robot2/state"], got["/robot2/state"], strict=True):
+        assert t == (m["q"] * (SAMPLES + 1) + m["k"]) * dt_ns
+    schemas = {summary_.schemas[c.schema_id].name for c in summary_.channels.values()}
+    assert {"foxglove.PoseInFrame", "foxglove.FrameTransforms", "foxglove.SceneUpdate"} <= schemas
+
+
+def test_ros2_profile_matches_an_independent_cdr_encoder(
+    simulated: tuple[Path, Scenario], tmp_path: Path
+) -> None:
+    out, scenario = simulated
+    target = tmp_path / "run-ros2.mcap"
+    assert cli.main(["export", str(out), "--mcap", str(target), "--ros2"]) == 0
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    iterations = stored(out)
+    q, dt_ns = len(iterations), round(scenario.dt * 1e9)
+    seen: dict[str, int] = defaultdict(int)
+    with target.open("rb") as stream:
+        reader = make_reader(stream)
+        assert reader.get_header().profile == "ros2"
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert (schema.encoding, channel.message_encoding) == ("ros2msg", "cdr")
+            typename = schema.name.replace("/", "/msg/")
+            # Our definition text is the one rosbags writes for that type, and our bytes
+            # are the ones its CDR encoder makes of what it decodes from them.
+            assert schema.data.decode() == store.generate_msgdef(typename, ros_version=2)[0]
+            decoded = store.deserialize_cdr(message.data, typename)
+            assert bytes(store.serialize_cdr(decoded, typename)) == message.data, channel.topic
+            seen[channel.topic] += 1
+            qq, k = divmod(message.log_time // dt_ns, SAMPLES + 1)
+            assert message.log_time == (qq * (SAMPLES + 1) + k) * dt_ns
+            parts = channel.topic.split("/")
+            if channel.topic == "/phi":
+                assert k == SAMPLES and decoded.data == iterations[qq].phi
+                continue
+            if channel.topic in ("/iteration", "/tf"):
+                assert channel.topic == "/tf" or (k == 0 and decoded.data == iterations[qq].q)
+                continue
+            i = int(parts[1].removeprefix("robot")) - 1
+            r = iterations[qq].robots[i]
+            what = parts[2]
+            if what == "state":
+                assert decoded.data.tolist() == [qq, k, *r.x[k].tolist(), float(r.rho[k])]
+            elif what == "pose":
+                wx, wy, yaw = world_pose(scenario, i, r.x[k], r.rho[k])
+                p, o = decoded.pose.position, decoded.pose.orientation
+                assert (p.x, p.y, p.z) == (float(wx), float(wy), 0.0)
+                assert (o.z, o.w) == (math.sin(float(yaw) / 2), math.cos(float(yaw) / 2))
+                assert decoded.header.frame_id == "world"
+            elif what == "command":
+                assert [decoded.twist.linear.x, decoded.twist.angular.z] == r.u[k].tolist()
+            elif what == "solve_ms":
+                assert decoded.data == float(r.solve_ms[k])
+            elif what == "radio":
+                assert decoded.data.tolist() == [getattr(r, c) for c in COUNTERS]
+                assert decoded.layout.dim[0].label == ",".join(COUNTERS)
+            else:
+                assert what == "path" and len(decoded.poses) > 1
+    for i in range(1, ROBOTS + 1):
+        assert seen[f"/robot{i}/state"] == seen[f"/robot{i}/pose"] == q * (SAMPLES + 1)
+        assert seen[f"/robot{i}/command"] == seen[f"/robot{i}/solve_ms"] == q * SAMPLES
+        assert seen[f"/robot{i}/radio"] == seen[f"/robot{i}/path"] == q
+    assert seen["/phi"] == seen["/iteration"] == q
+    assert seen["/tf"] == q * (SAMPLES + 1) * ROBOTS
+
+
+# --------------------------------------------------------------------------- the layout
+
+
+def test_the_layout_in_deploy_opens_the_bridge_channels() -> None:
+    path = REPO / "deploy" / "foxglove-layout.json"
+    text = path.read_text()
+    assert text == layout_json(5), "regenerate it: python -m fleetview.foxglove --layout FILE"
+    assert json.loads(text)["version"] == 1
+    for topic in ("/scene/paths", "/scene/formation", "/robot1/pose", "/robot5/pose"):
+        assert f'"{topic}"' in text, topic
+    for path_ in ("/phi.phi", "/robot5/command.solve_ms", "/robot2/command.u1", "/robot3/radio"):
+        assert f'"{path_}"' in text, path_
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["launch", "--foxglove", "localhost:x"],
+        ["launch", "--foxglove", "1.2.3.4:70000"],
+        ["watch", "--connect", "tcp/127.0.0.1:1", "--foxglove", "nonsense"],
+        ["export", "/nonexistent/run", "--mcap", "/tmp/x.mcap"],
+    ],
+)
+def test_bad_input_is_one_line_and_status_2(args: list[str], tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "orchestrator", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=PATIENCE,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_export_into_a_missing_directory_is_bad_input(
+    simulated: tuple[Path, Scenario], tmp_path: Path
+) -> None:
+    out, _ = simulated
+    assert cli.main(["export", str(out), "--mcap", str(tmp_path / "no" / "x.mcap")]) == 2
+    assert not (tmp_path / "no").exists()
