@@ -665,8 +665,12 @@ class FoxgloveBridge:
         buf = self._buffer(msg.q)
         if buf is None:
             return
-        self._announce(buf, {})  # its start message was missed (watch attached late)
         i, k = msg.robot, msg.k
+        if k > 0:
+            # The start message comes by another way than the states and may follow the
+            # first ones (k = 0), never a later one (caused by it). Without it by now it
+            # was missed: watch attached during the iteration.
+            self._announce(buf, {})
         position = self.channels.state(i, msg.q, k, msg.x, msg.rho)
         counters = buf.counters[i]
         counters["held_commands"] += int(msg.held)
