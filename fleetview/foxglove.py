@@ -573,6 +573,15 @@ class FoxgloveBridge:
         self._thread = threading.Thread(target=self._fold, name="foxglove bridge", daemon=True)
         self._thread.start()
 
+    def tell(self) -> None:
+        """Say where the bridge serves and records (once it is fed: a client that connects
+        after this line misses nothing that follows)."""
+        console = Console(soft_wrap=True, highlight=False)
+        if self.url is not None:
+            console.print(f"foxglove: {self.url} (read-only)")
+        if self.record is not None:
+            console.print(f"recording: {self.record}")
+
     # ------------------------------------------------------------------ in
 
     def put(self, tag: str, key: str, payload: Any) -> None:
@@ -721,7 +730,7 @@ def bridge_from_args(
     out: Path | None = None,
     authoritative: bool = False,
 ) -> FoxgloveBridge | None:
-    """The bridge `--foxglove` / `--record` ask for (None for neither); says where it is."""
+    """The bridge `--foxglove` / `--record` ask for (None for neither)."""
     record = record_path(out) if out is not None and getattr(args, "record", False) else None
     if args.foxglove is None and record is None:
         return None
@@ -733,10 +742,6 @@ def bridge_from_args(
         authoritative=authoritative,
         linger=args.foxglove_linger,
     )
-    if bridge.url is not None:
-        Console(soft_wrap=True, highlight=False).print(f"foxglove: {bridge.url} (read-only)")
-    if record is not None:
-        Console(soft_wrap=True, highlight=False).print(f"recording: {record}")
     return bridge
 
 

@@ -263,6 +263,8 @@ def _watch(args: argparse.Namespace, scenario: Scenario, console: Console) -> in
         bridge = bridge_from_args(args, scenario, run_id=run_id)  # --foxglove: Φ from states
         sink = dash.put if bridge is None else _both(dash.put, bridge.put)
         subscription = subscribe(session, Keys(run_id), sink)
+        if bridge is not None:
+            bridge.tell()
         try:
             with dash:
                 while not dash.wait(0.25):

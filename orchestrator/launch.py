@@ -253,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
             dash.start()
         if bridge is not None:  # it only listens too; it may wait for a viewer before spawning
             bridged = subscribe(fleet.session, fleet.keys, bridge.put)
+            bridge.tell()
             bridge.wait_for_client(args.foxglove_wait)
 
     def progress(it: Iteration) -> None:

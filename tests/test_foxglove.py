@@ -22,8 +22,9 @@ import pytest
 from mcap.reader import make_reader
 from netutil import PATIENT, REPO, launch_argv, line_starting, running, short_scenario, summary
 from rosbags.typesys import Stores, get_typestore
-from websockets.sync.client import connect
+from websockets.sync.client import ClientConnection, connect
 
+from fleetlink.session import free_endpoint
 from fleetview import export
 from fleetview.foxglove import COUNTERS, layout_json
 from fleetview.plane import world_pose
@@ -69,8 +70,8 @@ class FoxgloveClient:
     """A client of the Foxglove WebSocket protocol: subscribes to every advertised channel
     and keeps each message (log time, payload) by topic, until `/run` says `ended`."""
 
-    def __init__(self, url: str) -> None:
-        self.ws = connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE)
+    def __init__(self, ws: ClientConnection) -> None:
+        self.ws = ws
         self.channels: dict[int, dict[str, Any]] = {}
         self.messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         self._by_subscription: dict[int, str] = {}
@@ -98,9 +99,6 @@ class FoxgloveClient:
             self.messages[topic].append((log_time, bytes(frame[13:])))
             if topic == "/run" and json.loads(frame[13:])["status"] == "ended":
                 return
-
-    def close(self) -> None:
-        self.ws.close()
 
     def json(self, topic: str) -> list[dict[str, Any]]:
         return [json.loads(payload) for _, payload in self.messages[topic]]
@@ -178,12 +176,10 @@ def test_foxglove_client_sees_every_channel_and_every_message_of_a_launch(
     with running(argv) as proc:
         url = line_starting(proc, "foxglove: ").split()[1]
         assert url.startswith("ws://127.0.0.1:")
-        client = FoxgloveClient(url)
-        try:
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE) as ws:
+            client = FoxgloveClient(ws)
             client.subscribe_all()
             client.read_to_the_end()
-        finally:
-            client.close()
         stdout, stderr = proc.communicate(timeout=PATIENCE)
     assert proc.returncode == 0, stderr
 
@@ -232,7 +228,49 @@ def test_foxglove_client_sees_every_channel_and_every_message_of_a_launch(
         if topic.endswith(("/radio", "/command")) or topic == "/run":
             continue  # live ones carry more (the agent's status; counts so far)
         assert recorded[topic] == exported[topic], topic
-    assert "foxglove: ws://127.0.0.1:" in f"foxglove: {url}" and "recording:" in stdout
+    assert f"recording: {out / 'run.mcap'}" in stdout
+
+
+def test_watch_serves_a_run_it_attached_to(tmp_path: Path) -> None:
+    """`watch --foxglove` attached before the fleet starts (launch waits for a Foxglove
+    client of its own, which the test connects only once watch's client is subscribed):
+    watch's client gets every message, with Φ computed from the states equal to the
+    store's."""
+    out = tmp_path / "run"
+    endpoint = free_endpoint()
+    shape = ("--robots", str(ROBOTS), "--samples", str(SAMPLES), "--iterations", str(LEARNING))
+    launch = launch_argv(
+        out,
+        *shape,
+        "--foxglove",
+        "0",
+        "--foxglove-wait",
+        str(PATIENCE),
+        *PATIENT,
+        endpoint=endpoint,
+    )
+    watch = [
+        sys.executable, "-m", "orchestrator", "watch", "--connect", endpoint, *shape,
+        "--foxglove", "0", "--foxglove-linger", "30", "--wait", str(PATIENCE),
+    ]  # fmt: skip
+    with running(launch) as fleet, running(watch) as watcher:
+        gate = line_starting(fleet, "foxglove: ").split()[1]
+        url = line_starting(watcher, "foxglove: ").split()[1]
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE) as ws:
+            client = FoxgloveClient(ws)
+            client.subscribe_all()
+            with connect(gate, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE) as g:
+                FoxgloveClient(g).subscribe_all()  # launch may start now
+                client.read_to_the_end()
+        _, err = watcher.communicate(timeout=PATIENCE)
+        assert watcher.returncode == 0, err
+        _, err = fleet.communicate(timeout=PATIENCE)
+        assert fleet.returncode == 0, err
+    iterations = stored(out)
+    got = {t: client.json(t) for t in client.messages if schema_of(t).startswith("ildmpc.")}
+    assert set(client.messages) == topics_for(ROBOTS)
+    assert_states_and_commands(got, iterations, SAMPLES)
+    assert_phi(got["/phi"], iterations)
 
 
 # --------------------------------------------------------------------------- recorded
