@@ -25,6 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from PIL import Image
 
 from fleetview.plane import robot_colours, world_positions
 from ildmpc.memory import INITIAL, LEARNING, FloatArray, Iteration, RobotTrajectory
@@ -585,3 +586,72 @@ def paths(data: RunData, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.set_title(f"Paths in the plane, {label(it)} — {scenario.name}")
     return save(fig, path)
+
+
+# --------------------------------------------------------------------------- animation
+
+ANIMATION_FRAMES = 40  # at most: a few seconds to draw, a GIF of a few hundred kB
+ANIMATION_DPI = 80
+
+
+def animation(data: RunData, path: Path) -> Path:
+    """A GIF of the formation moving along its path: the first iteration beside the last,
+    each robot with its desired path (dashed), its track so far, where it is now, and a
+    line to each robot it is connected to. Drawn once on Agg, then only moved per frame."""
+    scenario = data.scenario
+    n = scenario.n
+    colours = robot_colours(n)
+    shown = [data.iterations[0], data.final] if len(data.iterations) > 1 else [data.final]
+    world = [[world_positions(scenario, i, it.robots[i]) for i in range(n)] for it in shown]
+    xs = np.concatenate([w[0] for ws in world for w in ws])
+    ys = np.concatenate([w[1] for ws in world for w in ws])
+    pad = 0.05 * max(np.ptp(xs), np.ptp(ys), 1e-9)
+    fig = new_figure(5.2 * len(shown), 4.4)
+    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    pairs = [(i, j) for i, j, _ in data.edges()]
+    moving = []
+    for ax, it, ws in zip(axes, shown, world, strict=True):
+        for i in range(n):
+            grid_rho = np.linspace(
+                float(np.min(it.robots[i].rho)), float(np.max(it.robots[i].rho)), 200
+            )
+            gx, gy = scenario.robots[i].path.point(grid_rho)
+            ax.plot(gx, gy, color=colours[i], lw=0.8, ls="--", alpha=0.6)
+        edges = [ax.plot([], [], color=EDGE_COLOUR, lw=1.0, alpha=0.7)[0] for _ in pairs]
+        tracks = [ax.plot([], [], color=colours[i], lw=1.6)[0] for i in range(n)]
+        dots = [
+            ax.plot([], [], "o", ms=6, color=colours[i], mec="black", mew=0.6)[0] for i in range(n)
+        ]
+        clock = ax.text(0.02, 0.96, "", transform=ax.transAxes, va="top", fontsize=9)
+        ax.set_xlim(xs.min() - pad, xs.max() + pad)
+        ax.set_ylim(ys.min() - pad, ys.max() + pad)
+        ax.set_title(f"{label(it)} (Φ = {it.phi:.4g})", fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.grid(alpha=0.3)
+        moving.append((ws, edges, tracks, dots, clock))
+    fig.suptitle(f"The formation along its path — {scenario.name}", fontsize=11)
+    # Draw the still parts once (layout included), then per frame only the moving ones.
+    fig.set_dpi(ANIMATION_DPI)
+    canvas = fig.canvas
+    canvas.draw()
+    fig.set_layout_engine("none")
+    background = canvas.copy_from_bbox(fig.bbox)
+    samples = scenario.samples
+    step = max(1, math.ceil((samples + 1) / ANIMATION_FRAMES))
+    frames = []
+    for k in [*range(0, samples + 1, step), *([samples] if samples % step else [])]:
+        canvas.restore_region(background)
+        for ax, (ws, edges, tracks, dots, clock) in zip(axes, moving, strict=True):
+            for (i, j), edge in zip(pairs, edges, strict=True):
+                edge.set_data([ws[i][0][k], ws[j][0][k]], [ws[i][1][k], ws[j][1][k]])
+            for i in range(n):
+                tracks[i].set_data(ws[i][0][: k + 1], ws[i][1][: k + 1])
+                dots[i].set_data([ws[i][0][k]], [ws[i][1][k]])
+            clock.set_text(f"t = {k * scenario.dt:.1f} s")
+            for artist in (*edges, *tracks, *dots, clock):
+                ax.draw_artist(artist)
+        frames.append(Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB"))
+    frames = [f.quantize(colors=64, method=Image.Quantize.FASTOCTREE) for f in frames]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
+    return path

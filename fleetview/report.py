@@ -6,7 +6,8 @@ also holds the RMPC run in a subdirectory named by the meta's `baseline` (`rmpc/
 last iteration is then what ILDMPC's last one is drawn against.
 
 Writes `RUN_DIR/figures/*.png` and `RUN_DIR/report.md`, which embeds every figure with the
-paper's claim for it and what this run shows, and the per-iteration summary table.
+paper's claim for it and what this run shows, and the per-iteration summary table, and
+`RUN_DIR/figures/formation.gif`: the formation moving, the first iteration beside the last.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ log = logging.getLogger(__name__)
 
 FIGURE_DIR = "figures"
 REPORT = "report.md"
+ANIMATION = "formation.gif"
 DEFAULT_BASELINE = "rmpc"
 
 
@@ -478,6 +480,18 @@ def make_report(run_dir: Path) -> Path:
             f"- **This run**: {ours[spec.key]}",
             "",
         ]
+    gif = figures.animation(d, fig_dir / ANIMATION)
+    side = "the first iteration beside the last" if len(d.iterations) > 1 else "its one iteration"
+    lines += [
+        f"## {len(FIGURES) + 1}. The formation moving",
+        "",
+        f"![The formation along its path, {side}]({FIGURE_DIR}/{gif.name})",
+        "",
+        f"- {side.capitalize()}: every robot's desired path (dashed), its track so far, where "
+        "it is, and a line to each robot it is connected to "
+        f"([{gif.name}]({FIGURE_DIR}/{gif.name})).",
+        "",
+    ]
     path = run.directory / REPORT
     path.write_text("\n".join(lines))
     return path

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib import image
+from PIL import Image
 
 from fleetview.figures import RunData
 from fleetview.plane import world_positions
@@ -223,3 +224,24 @@ def test_world_positions_follow_the_path_frame() -> None:
     heading = robot.path.tangent_angle(rho)
     along = (x - px) * np.cos(heading) + (y - py) * np.sin(heading)
     assert np.allclose(along, 0.0)
+
+
+def test_report_animates_the_first_and_the_last_iteration(simulate_run: Path) -> None:
+    assert main(["report", str(simulate_run)]) == 0
+    report = (simulate_run / REPORT).read_text()
+    gif = simulate_run / FIGURE_DIR / "formation.gif"
+    assert f"]({FIGURE_DIR}/formation.gif)" in report
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames > 10
+        width, height = im.size
+        assert width > 1.8 * height  # two panels side by side
+        im.seek(0)
+        first = np.asarray(im.convert("RGB")).copy()
+        im.seek(im.n_frames - 1)
+        last = np.asarray(im.convert("RGB"))
+    assert (first != last).any(axis=2).mean() > 0.001  # the robots moved
+    # Both panels: the robots' colours appear left and right of the middle.
+    half = width // 2
+    blue = np.array([0x1F, 0x77, 0xB4])
+    near = np.abs(last.astype(int) - blue).sum(axis=2) < 40
+    assert near[:, :half].any() and near[:, half:].any()
