@@ -176,11 +176,12 @@ def test_foxglove_client_sees_every_channel_and_every_message_of_a_launch(
     with running(argv) as proc:
         url = line_starting(proc, "foxglove: ").split()[1]
         assert url.startswith("ws://127.0.0.1:")
+        assert line_starting(proc, "recording: ") == f"recording: {out / 'run.mcap'}"
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=PATIENCE) as ws:
             client = FoxgloveClient(ws)
             client.subscribe_all()
             client.read_to_the_end()
-        stdout, stderr = proc.communicate(timeout=PATIENCE)
+        _, stderr = proc.communicate(timeout=PATIENCE)
     assert proc.returncode == 0, stderr
 
     # Every channel, with its schema.
@@ -228,7 +229,6 @@ def test_foxglove_client_sees_every_channel_and_every_message_of_a_launch(
         if topic.endswith(("/radio", "/command")) or topic == "/run":
             continue  # live ones carry more (the agent's status; counts so far)
         assert recorded[topic] == exported[topic], topic
-    assert f"recording: {out / 'run.mcap'}" in stdout
 
 
 def test_watch_serves_a_run_it_attached_to(tmp_path: Path) -> None:
