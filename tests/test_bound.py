@@ -1,0 +1,110 @@
+"""The centralised optimum Φ* (ildmpc.bound, algorithm.md §8): checked against an
+independent formulation, and no controller below it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from ildmpc.bound import centralised_optimum
+from ildmpc.metrics import iteration_performance
+from ildmpc.model import Plant
+from ildmpc.scenario import Scenario, load_scenario
+from ildmpc.simulate import simulate
+
+
+def short(name: str, samples: int, **changes) -> Scenario:
+    return replace(load_scenario(name), samples=samples, **changes)
+
+
+def dense_optimum(scenario: Scenario) -> float:
+    """Φ* by another formulation and solver: Φ as a dense bounded least-squares problem in
+    the inputs alone, its affine map read off the plant by superposition (one run with
+    zero inputs, one per unit input), solved by scipy's lsq_linear."""
+    n, samples = scenario.n, scenario.samples
+    edges = list(zip(*np.nonzero(scenario.adjacency), strict=True))
+
+    def residuals(u: np.ndarray) -> np.ndarray:
+        plant = Plant(scenario)
+        xs, rhos = [plant.x.copy()], [plant.rho.copy()]
+        for k in range(samples):
+            x, rho = plant.step(k, u.reshape(n, samples, 2)[:, k])
+            xs.append(x)
+            rhos.append(rho)
+        x, rho = np.array(xs), np.array(rhos)  # (T+1, n, 3), (T+1, n)
+        coupling = [rho[:, i] - rho[:, j] - scenario.rho_ref[i, j] for i, j in edges]
+        return np.concatenate([x.ravel(), np.concatenate(coupling)])
+
+    free = residuals(np.zeros(n * samples * 2))
+    columns = [residuals(unit) - free for unit in np.eye(n * samples * 2)]
+    solution = lsq_linear(
+        np.column_stack(columns),
+        -free,
+        bounds=(-scenario.u_max, scenario.u_max),
+        method="bvls",
+        tol=1e-12,
+    )
+    return float(np.sum((np.column_stack(columns) @ solution.x + free) ** 2))
+
+
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        # A tight bound, so that inputs sit on it: the box is part of what is checked.
+        short("lane-change", 20, u_max=0.3),
+        short("concentric-circles", 20, u_max=0.1),
+        short("line", 20).nominal(),
+    ],
+    ids=["lane-change", "circles", "line-nominal"],
+)
+def test_matches_an_independent_dense_formulation(scenario: Scenario) -> None:
+    bound = centralised_optimum(scenario)
+    assert bound.solved
+    assert bound.phi == pytest.approx(dense_optimum(scenario), rel=1e-6)
+    assert bound.objective == pytest.approx(bound.phi, rel=1e-6)
+    assert np.all(np.abs(bound.u) <= scenario.u_max)
+    if scenario.u_max < 1:
+        assert np.any(np.isclose(np.abs(bound.u), scenario.u_max, atol=1e-6))
+
+
+def test_trajectories_are_the_plants_and_score_phi() -> None:
+    scenario = short("lane-change", 30)
+    bound = centralised_optimum(scenario)
+    plant = Plant(scenario)
+    for k in range(scenario.samples):
+        x, rho = plant.step(k, bound.u[:, k])
+        np.testing.assert_allclose(bound.x[:, k + 1], x, atol=1e-12)
+        np.testing.assert_allclose(bound.rho[:, k + 1], rho, atol=1e-12)
+    per_robot = iteration_performance(scenario, bound.x, bound.rho)
+    np.testing.assert_allclose(bound.phi_per_robot, per_robot)
+    assert bound.phi == pytest.approx(per_robot.sum())
+
+
+# Φ* is solved to Clarabel's tolerances (1e-10) and replayed through the plant, so a
+# controller may meet it but not undercut it by more than this relative margin.
+SOLVER_TOLERANCE = 1e-7
+
+
+@pytest.mark.parametrize("nominal", [False, True], ids=["uncertain", "nominal"])
+@pytest.mark.parametrize("controller", ["dmpc", "ildmpc", "rmpc"])
+def test_no_controller_beats_the_optimum(controller: str, nominal: bool) -> None:
+    scenario = short("lane-change", 40, iterations=2)
+    if nominal:
+        scenario = scenario.nominal()
+    phi_star = centralised_optimum(scenario).phi
+    result = simulate(scenario, controller)
+    assert result.iterations
+    for it in result.iterations:
+        assert it.phi >= phi_star * (1 - SOLVER_TOLERANCE), (it.q, it.kind, it.phi, phi_star)
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [("lane-change", 14.470), ("concentric-circles", 27.353), ("line", 25.493)],
+)
+def test_shipped_scenarios_give_the_independent_figures(name: str, expected: float) -> None:
+    # algorithm.md §8's figures, from a dense formulation in a modelling language.
+    assert centralised_optimum(load_scenario(name)).phi == pytest.approx(expected, rel=5e-4)
