@@ -37,7 +37,9 @@ def non_negative_int(text: str) -> int:
     return value
 
 
-def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = True) -> None:
+def add_scenario_options(
+    parser: argparse.ArgumentParser, *, controller: bool = True, iterations: bool = True
+) -> None:
     parser.add_argument(
         "--scenario",
         default=DEFAULT_SCENARIO,
@@ -45,12 +47,13 @@ def add_scenario_options(parser: argparse.ArgumentParser, *, controller: bool = 
     )
     if controller:
         parser.add_argument("--controller", choices=CONTROLLERS, default="ildmpc")
-    parser.add_argument(
-        "--iterations",
-        type=positive_int,
-        default=None,
-        help="learning iterations (default: the scenario's)",
-    )
+    if iterations:
+        parser.add_argument(
+            "--iterations",
+            type=positive_int,
+            default=None,
+            help="learning iterations (default: the scenario's)",
+        )
     parser.add_argument(
         "--robots",
         type=positive_int,

@@ -34,6 +34,7 @@ class OneLineParser(argparse.ArgumentParser):
 COMMANDS = {
     "simulate": "orchestrator.simulate",
     "compare": "orchestrator.compare",
+    "bound": "orchestrator.bound",
     "launch": "orchestrator.launch",
     "experiment": "orchestrator.experiment",
     "report": "fleetview.report",

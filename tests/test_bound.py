@@ -3,7 +3,11 @@ independent formulation, and no controller below it."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +18,7 @@ from ildmpc.metrics import iteration_performance
 from ildmpc.model import Plant
 from ildmpc.scenario import Scenario, load_scenario
 from ildmpc.simulate import simulate
+from orchestrator.cli import main
 
 
 def short(name: str, samples: int, **changes) -> Scenario:
@@ -108,3 +113,57 @@ def test_no_controller_beats_the_optimum(controller: str, nominal: bool) -> None
 def test_shipped_scenarios_give_the_independent_figures(name: str, expected: float) -> None:
     # algorithm.md §8's figures, from a dense formulation in a modelling language.
     assert centralised_optimum(load_scenario(name)).phi == pytest.approx(expected, rel=5e-4)
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def test_bound_command_writes_strict_json(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "bound"
+    argv = ["bound", "--scenario", "line", "--samples", "30", "--nominal", "--out", str(out)]
+    assert main(argv) == 0
+    record = json.loads(
+        (out / "bound.json").read_text(),
+        parse_constant=lambda name: pytest.fail(f"bound.json holds {name}"),
+    )
+    expected = centralised_optimum(short("line", 30).nominal())
+    assert record["phi"] == pytest.approx(expected.phi, rel=1e-9)
+    assert record["phi_per_robot"] == pytest.approx(expected.phi_per_robot.tolist(), rel=1e-9)
+    assert (record["robots"], record["nominal"], record["samples"]) == (4, True, 30)
+    assert record["status"] == "Solved"
+    assert np.array(record["trajectories"]["u"]).shape == (4, 30, 2)
+    assert f"{expected.phi:.6g}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["--scenario", "no-such-scenario"], "no-such-scenario"),
+        (["--iterations", "3"], "--iterations"),
+        (["--robots", "1"], "robots"),
+    ],
+)
+def test_bound_command_refuses_bad_input_in_one_line(args: list[str], names: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "orchestrator", "bound", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and names in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bound_command_refuses_a_file_as_out(tmp_path: Path) -> None:
+    target = tmp_path / "a-file"
+    target.write_text("kept\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "orchestrator", "bound", "--out", str(target)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert target.read_text() == "kept\n"

@@ -1,0 +1,93 @@
+"""`bound`: the centralised optimum Φ* of a scenario (ildmpc.bound), the yardstick every
+controller's Φ is measured by.
+
+Prints Φ* and Φ*_i, and writes `DIR/bound.json` (strict JSON: the scenario's settings that
+rebuild it, Φ*, the solver's status and the optimal trajectories).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from fleetlink.options import BadInput, add_scenario_options, default_out, scenario_from_args
+from ildmpc.bound import Bound, centralised_optimum
+from ildmpc.scenario import Scenario
+from runstore.store import scenario_meta
+
+FILENAME = "bound.json"
+SCHEMA = 1
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bound", help="the centralised optimum Φ*: the least Φ any controller could reach"
+    )
+    add_scenario_options(p, controller=False, iterations=False)
+    p.set_defaults(run=run)
+
+
+def bound_record(args: argparse.Namespace, scenario: Scenario, bound: Bound) -> dict[str, Any]:
+    """What bound.json holds: the scenario as `scenario_meta` names it, Φ*, and the
+    trajectories that reach it (x (n, T+1, 3), rho (n, T+1), u (n, T, 2))."""
+    return {
+        "schema": SCHEMA,
+        "scenario": scenario.name,
+        **scenario_meta(
+            args.scenario,
+            robots=scenario.n,
+            nominal=bool(args.nominal),
+            graph=args.graph,
+            graph_seed=args.graph_seed,
+        ),
+        "samples": scenario.samples,
+        "phi": bound.phi,
+        "phi_per_robot": bound.phi_per_robot.tolist(),
+        "status": bound.status,
+        "objective": bound.objective,
+        "solve_s": bound.solve_s,
+        "trajectories": {"x": bound.x.tolist(), "rho": bound.rho.tolist(), "u": bound.u.tolist()},
+    }
+
+
+def write_bound(out: Path, record: dict[str, Any]) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / FILENAME
+    path.write_text(json.dumps(record, indent=1, allow_nan=False) + "\n")
+    return path
+
+
+def table(scenario: Scenario, bound: Bound) -> Table:
+    t = Table(title=f"Φ*, {scenario.name}")
+    t.add_column("robot", justify="right")
+    t.add_column("Φ*_i", justify="right")
+    for i, phi in enumerate(bound.phi_per_robot):
+        t.add_row(str(i + 1), f"{phi:.4f}")
+    t.add_row("all", f"{bound.phi:.4f}")
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = scenario_from_args(args)
+    out = args.out or default_out("bound", scenario)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"{out}: --out: exists and is not a directory")
+    bound = centralised_optimum(scenario)
+    console = Console()
+    console.print(table(scenario, bound))
+    if not bound.solved:
+        # An inaccurate optimum is no yardstick: say so, write nothing.
+        console.print(f"the solver did not solve the problem: {bound.status}", style="red")
+        return 1
+    path = write_bound(out, bound_record(args, scenario, bound))
+    console.print(
+        f"Φ* = {bound.phi:.6g} ({scenario.n} robots, T = {scenario.samples}; "
+        f"solved in {bound.solve_s:.2f} s)"
+    )
+    console.print(f"written: {path}", soft_wrap=True)
+    return 0
