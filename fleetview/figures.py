@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from ildmpc.bound import Bound
 from ildmpc.memory import INITIAL, LEARNING, FloatArray, Iteration, RobotTrajectory
 from ildmpc.scenario import Scenario
 
@@ -39,6 +40,7 @@ CONTROLLER_STYLE = {
     "dmpc": {"color": "0.55", "linestyle": ":"},
 }
 CONTROLLER_NAME = {"ildmpc": "ILDMPC", "rmpc": "RMPC", "dmpc": "DMPC"}
+OPTIMUM_STYLE = {"color": "#2e7d32", "linestyle": "-."}  # Φ*, which no controller is
 EDGE_COLOUR = "#3b4cc0"  # pairs of robots are not robots: one neutral blue for all
 TARGET_COLOUR = "#d4a017"
 
@@ -53,6 +55,7 @@ class RunData:
     scenario: Scenario
     iterations: list[Iteration]  # the run's own, in q order
     baseline: Iteration | None = None  # RMPC's run beside it (a compare run), if any
+    bound: Bound | None = None  # the centralised optimum Φ* of the run's scenario
 
     @property
     def time(self) -> FloatArray:
@@ -351,7 +354,8 @@ def path_parameters(data: RunData, path: Path) -> Path:
 
 def phi(data: RunData, path: Path) -> Path:
     """Φ^q over every run (left), the learning iterations alone (middle: their change is
-    small beside the initial runs'), and each robot's share Φ_i^q (right)."""
+    small beside the initial runs'), and each robot's share Φ_i^q (right); the centralised
+    optimum Φ* as a line on the first."""
     n = data.scenario.n
     colours = robot_colours(n)
     learn = data.learning
@@ -404,6 +408,11 @@ def phi(data: RunData, path: Path) -> Path:
         total.axhline(data.baseline.phi, **CONTROLLER_STYLE["rmpc"], lw=1.2)
         handles.append(
             Line2D([], [], **CONTROLLER_STYLE["rmpc"], label=f"RMPC: {data.baseline.phi:.4g}")
+        )
+    if data.bound is not None:  # not on the zoom, whose point is the learning steps' size
+        total.axhline(data.bound.phi, **OPTIMUM_STYLE, lw=1.2)
+        handles.append(
+            Line2D([], [], **OPTIMUM_STYLE, label=f"centralised optimum Φ*: {data.bound.phi:.4g}")
         )
     if not learn and not data.initial:
         total.plot(qs, [it.phi for it in data.iterations], "o", color="black")

@@ -26,6 +26,7 @@ from rich.console import Console
 from fleetlink.options import BadInput
 from fleetview import figures
 from fleetview.figures import RunData, label
+from ildmpc.bound import Bound, centralised_optimum
 from ildmpc.memory import Iteration
 from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
@@ -122,7 +123,18 @@ def load_run(run_dir: Path) -> Run:
             summary = json.loads((run_dir / "summary.json").read_text())
         except (OSError, ValueError) as exc:
             log.warning("%s: unreadable (%s); the report goes without it", run_dir, exc)
-    return Run(run_dir, meta, RunData(scenario, iterations, baseline), summary, baseline_dir)
+    bound = optimum(scenario)
+    return Run(run_dir, meta, RunData(scenario, iterations, baseline, bound), summary, baseline_dir)
+
+
+def optimum(scenario: Scenario) -> Bound | None:
+    """Φ* of the run's scenario (pure core, a fraction of a second), or None if the solver
+    could not vouch for it: a report must not quote an inaccurate yardstick."""
+    bound = centralised_optimum(scenario)
+    if not bound.solved:
+        log.warning("no centralised optimum for the report: the solver says %s", bound.status)
+        return None
+    return bound
 
 
 # --------------------------------------------------------------------------- the paper
@@ -319,6 +331,8 @@ def ours_phi(d: RunData, sim: int | None, summary: dict[str, Any] | None) -> str
             )
     if d.baseline is not None:
         text += f" RMPC: {d.baseline.phi:.4g}."
+    if d.bound is not None:
+        text += " " + ours_optimum(d, d.bound)
     if summary is not None and "converged" in summary:
         text += f" Converged (relative change below tolerance): {bool(summary['converged'])}."
     paper = {1: 0.9515, 2: 1.08076}.get(sim or 0)
@@ -328,6 +342,32 @@ def ours_phi(d: RunData, sim: int | None, summary: dict[str, Any] | None) -> str
             "so the absolute values are not expected to match; the trend is what compares."
         )
     return text
+
+
+def gap_closed(best: float, last: float, optimum: float) -> float | None:
+    """The share of the gap from the best initial run to Φ* that learning closed, or None
+    when the best initial run already sits at Φ* (no gap to close)."""
+    gap = best - optimum
+    return (best - last) / gap if gap > 0 else None
+
+
+def ours_optimum(d: RunData, bound: Bound) -> str:
+    star = bound.phi
+    text = f"Centralised optimum Φ* = {star:.4g} (ildmpc.bound: true model, known disturbance)"
+    if star <= 0:
+        return text + "."
+    text += f"; last Φ/Φ* = {d.final.phi / star:.3f}"
+    best = d.best_initial
+    if d.learning and best is not None:
+        share = gap_closed(best.phi, d.final.phi, star)
+        if share is not None:
+            text += (
+                f"; share of the gap from the best initial run (Φ/Φ* = {best.phi / star:.3f}) "
+                f"closed: {100 * share:.1f} %"
+            )
+    if d.baseline is not None:
+        text += f"; RMPC Φ/Φ* = {d.baseline.phi / star:.3f}"
+    return text + "."
 
 
 def ours_solve_time(d: RunData) -> str:
@@ -455,6 +495,8 @@ def make_report(run_dir: Path) -> Path:
             f"- wall time {run.summary.get('wall_s', float('nan')):.2f} s, "
             f"converged: {run.summary.get('converged')}"
         )
+    if d.bound is not None:
+        lines.append(f"- centralised optimum Φ* = {d.bound.phi:.4f} (the least Φ possible)")
     for key in ("seed", "impairments"):
         if meta.get(key) is not None:
             lines.append(f"- {key}: `{json.dumps(meta[key])}`")

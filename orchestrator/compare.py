@@ -1,5 +1,8 @@
 """`compare`: ILDMPC against DMPC and RMPC on one scenario, as a table and compare.json.
 
+Beside them stands the centralised optimum Φ* (ildmpc.bound), the least Φ any controller
+could reach: compare.json's `bound` and each controller's `phi_over_bound` measure by it.
+
 ILDMPC's initial iterations are DMPC runs (one per input weight of the scenario); the DMPC
 column is the best of them, the strongest baseline we have, not the first.
 
@@ -21,6 +24,7 @@ from rich.console import Console
 from rich.table import Table
 
 from fleetlink.options import add_scenario_options, default_out, scenario_from_args
+from ildmpc.bound import centralised_optimum
 from ildmpc.memory import INITIAL, Iteration
 from ildmpc.metrics import overshoot, settling_time
 from ildmpc.scenario import Scenario
@@ -36,6 +40,7 @@ from orchestrator.simulate import (
 )
 
 BASELINE_DIR = "rmpc"  # the RMPC run's directory inside a compare run's directory
+CONTROLLERS = ("ildmpc", "dmpc", "rmpc")  # the table's columns, before Φ*'s
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -70,12 +75,21 @@ def compare(
     robust = simulate(scenario, "rmpc", on_iteration=on_rmpc)
     initial = [it for it in learning.iterations if it.kind == INITIAL]
     best_dmpc = min(initial, key=lambda it: it.phi)
-    result = {
+    optimum = centralised_optimum(scenario)
+    result: dict[str, Any] = {
         "scenario": scenario.name,
         "ildmpc": describe(scenario, learning.iterations[-1]),
         "dmpc": describe(scenario, best_dmpc),
         "rmpc": describe(scenario, robust.iterations[-1]),
+        "bound": {
+            "phi": optimum.phi,
+            "phi_per_robot": optimum.phi_per_robot.tolist(),
+            "status": optimum.status,
+        },
     }
+    for name in CONTROLLERS:  # no ratio to a zero optimum (a fleet that starts in place)
+        ratio = result[name]["phi_final"] / optimum.phi if optimum.phi > 0 else None
+        result[name]["phi_over_bound"] = ratio
     # Solve times of one run side by side: ILDMPC's learning iterations vs RMPC's run.
     ild = np.concatenate(
         [r.solve_ms for it in learning.iterations if it.kind != INITIAL for r in it.robots]
@@ -89,10 +103,18 @@ def compare(
 def table(result: dict[str, Any], n: int) -> Table:
     t = Table(title=f"{result['scenario']}: ILDMPC vs DMPC vs RMPC")
     t.add_column("")
-    for name in ("ildmpc", "dmpc", "rmpc"):
+    for name in CONTROLLERS:
         t.add_column(name.upper(), justify="right")
+    t.add_column("Φ* (optimum)", justify="right")
+    bound = result["bound"]
+    t.add_row(
+        "final Φ",
+        *(f"{result[name]['phi_final']:.4f}" for name in CONTROLLERS),
+        f"{bound['phi']:.4f}",
+    )
+    ratios = [result[name]["phi_over_bound"] for name in CONTROLLERS]
+    t.add_row("Φ / Φ*", *("n/a" if r is None else f"{r:.3f}" for r in ratios), "1")
     rows = [
-        ("final Φ", lambda d: f"{d['phi_final']:.4f}"),
         ("solve p50 ms", lambda d: f"{d['solve_ms_p50']:.3f}"),
         ("solve p99 ms", lambda d: f"{d['solve_ms_p99']:.3f}"),
     ]
@@ -100,7 +122,7 @@ def table(result: dict[str, Any], n: int) -> Table:
         rows.append((f"robot {i + 1} overshoot", lambda d, i=i: f"{100 * d['overshoot'][i]:.1f} %"))
         rows.append((f"robot {i + 1} settling s", lambda d, i=i: f"{d['settling_time_s'][i]:.1f}"))
     for label, fmt in rows:
-        t.add_row(label, *(fmt(result[name]) for name in ("ildmpc", "dmpc", "rmpc")))
+        t.add_row(label, *(fmt(result[name]) for name in CONTROLLERS), "")
     return t
 
 

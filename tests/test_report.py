@@ -16,6 +16,7 @@ from matplotlib import image
 
 from fleetview.figures import RunData, world_positions
 from fleetview.report import FIGURE_DIR, FIGURES, REPORT
+from ildmpc.bound import centralised_optimum
 from ildmpc.scenario import load_scenario
 from orchestrator.cli import main
 from runstore.store import IterationStore, scenario_from_meta
@@ -89,6 +90,12 @@ def test_compare_records_both_runs(compare_run: Path) -> None:
     assert result["ildmpc"]["phi_final"] == learning[-1].phi
     assert result["rmpc"]["phi_final"] == robust[-1].phi
     assert json.loads((compare_run / "rmpc" / "summary.json").read_text())["controller"] == "rmpc"
+    # The centralised optimum stands beside them, below every controller.
+    star = result["bound"]["phi"]
+    assert star == pytest.approx(centralised_optimum(scenario_from_meta(meta)).phi, rel=1e-9)
+    for name in ("ildmpc", "dmpc", "rmpc"):
+        assert result[name]["phi_final"] >= star
+        assert result[name]["phi_over_bound"] == pytest.approx(result[name]["phi_final"] / star)
 
 
 def test_simulate_prints_the_report_command(
@@ -140,6 +147,12 @@ def test_compare_report_has_every_figure(compare_run: Path) -> None:
     _, robust = read_store(compare_run / "rmpc" / "memory.sqlite")
     assert f"| {learning[-1].q} | learning | ildmpc | {learning[-1].phi:.4f} |" in report
     assert f"RMPC: {robust[-1].phi:.4g}." in report
+    # Φ* and the share of the gap from the best initial run that learning closed.
+    star = json.loads((compare_run / "compare.json").read_text())["bound"]["phi"]
+    best = min(it.phi for it in learning if it.kind == "initial")
+    closed = 100 * (best - learning[-1].phi) / (best - star)
+    assert f"centralised optimum Φ* = {star:.4f}" in report
+    assert f"closed: {closed:.1f} %" in report
 
 
 def test_report_command_on_a_simulate_run(
