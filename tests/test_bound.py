@@ -106,6 +106,15 @@ def test_no_controller_beats_the_optimum(controller: str, nominal: bool) -> None
         assert it.phi >= phi_star * (1 - SOLVER_TOLERANCE), (it.q, it.kind, it.phi, phi_star)
 
 
+def test_a_learner_that_comes_close_still_does_not_undercut_it() -> None:
+    # With the horizon over the whole iteration ILDMPC ends within about 1 % of Φ* here
+    # (1.0091 measured), so a Φ* even slightly too high would be caught.
+    scenario = short("lane-change", 25, horizon=25, iterations=3).nominal()
+    phi_star = centralised_optimum(scenario).phi
+    phis = [it.phi for it in simulate(scenario, "ildmpc").iterations]
+    assert min(phis) >= phi_star * (1 - SOLVER_TOLERANCE), (phis, phi_star)
+
+
 @pytest.mark.parametrize(
     ("name", "expected"),
     [("lane-change", 14.470), ("concentric-circles", 27.353), ("line", 25.493)],
