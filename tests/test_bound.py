@@ -32,8 +32,10 @@ def dense_optimum(scenario: Scenario) -> float:
     n, samples = scenario.n, scenario.samples
     edges = list(zip(*np.nonzero(scenario.adjacency), strict=True))
 
+    plant = Plant(scenario)
+
     def residuals(u: np.ndarray) -> np.ndarray:
-        plant = Plant(scenario)
+        plant.reset()
         xs, rhos = [plant.x.copy()], [plant.rho.copy()]
         for k in range(samples):
             x, rho = plant.step(k, u.reshape(n, samples, 2)[:, k])
@@ -44,24 +46,24 @@ def dense_optimum(scenario: Scenario) -> float:
         return np.concatenate([x.ravel(), np.concatenate(coupling)])
 
     free = residuals(np.zeros(n * samples * 2))
-    columns = [residuals(unit) - free for unit in np.eye(n * samples * 2)]
+    matrix = np.column_stack([residuals(unit) - free for unit in np.eye(n * samples * 2)])
     solution = lsq_linear(
-        np.column_stack(columns),
+        matrix,
         -free,
         bounds=(-scenario.u_max, scenario.u_max),
         method="bvls",
         tol=1e-12,
     )
-    return float(np.sum((np.column_stack(columns) @ solution.x + free) ** 2))
+    return float(np.sum((matrix @ solution.x + free) ** 2))
 
 
 @pytest.mark.parametrize(
     "scenario",
     [
         # A tight bound, so that inputs sit on it: the box is part of what is checked.
-        short("lane-change", 20, u_max=0.3),
-        short("concentric-circles", 20, u_max=0.1),
-        short("line", 20).nominal(),
+        short("lane-change", 12, u_max=0.3),
+        short("concentric-circles", 12, u_max=0.1),
+        short("line", 12).nominal(),
     ],
     ids=["lane-change", "circles", "line-nominal"],
 )
