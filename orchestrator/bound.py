@@ -18,7 +18,7 @@ from rich.table import Table
 from fleetlink.options import BadInput, add_scenario_options, default_out, scenario_from_args
 from ildmpc.bound import Bound, centralised_optimum
 from ildmpc.scenario import Scenario
-from runstore.store import scenario_meta
+from orchestrator.simulate import meta_of_scenario
 
 FILENAME = "bound.json"
 SCHEMA = 1
@@ -38,13 +38,7 @@ def bound_record(args: argparse.Namespace, scenario: Scenario, bound: Bound) -> 
     return {
         "schema": SCHEMA,
         "scenario": scenario.name,
-        **scenario_meta(
-            args.scenario,
-            robots=scenario.n,
-            nominal=bool(args.nominal),
-            graph=args.graph,
-            graph_seed=args.graph_seed,
-        ),
+        **meta_of_scenario(args, scenario),
         "samples": scenario.samples,
         "phi": bound.phi,
         "phi_per_robot": bound.phi_per_robot.tolist(),

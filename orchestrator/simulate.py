@@ -37,19 +37,24 @@ def add_report_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def meta_of_scenario(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
+    """The scenario options as `scenario_meta` records them (what rebuilds the scenario)."""
+    return scenario_meta(
+        args.scenario,
+        robots=scenario.n,
+        nominal=bool(args.nominal),
+        graph=args.graph,
+        graph_seed=args.graph_seed,
+    )
+
+
 def run_meta(
     args: argparse.Namespace, scenario: Scenario, *, controller: str, mode: str, **extra: Any
 ) -> dict[str, Any]:
     """What the store keeps about a run: enough for `report` to rebuild its scenario."""
     return {
         "scenario": scenario.name,
-        **scenario_meta(
-            args.scenario,
-            robots=scenario.n,
-            nominal=bool(args.nominal),
-            graph=args.graph,
-            graph_seed=args.graph_seed,
-        ),
+        **meta_of_scenario(args, scenario),
         "controller": controller,
         "mode": mode,
         "iterations": args.iterations,
