@@ -52,7 +52,7 @@ class Bound:
     u: FloatArray
     status: str  # the solver's status ("Solved" when all is well)
     objective: float  # the solver's objective plus the k = 0 constant: Φ* up to tolerance
-    solve_s: float  # wall time of the solve
+    solve_s: float  # wall time of setting up, solving and replaying
 
     @property
     def solved(self) -> bool:

@@ -80,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     path = write_bound(out, bound_record(args, scenario, bound))
     console.print(
-        f"Φ* = {bound.phi:.6g} ({scenario.n} robots, T = {scenario.samples}; "
-        f"solved in {bound.solve_s:.2f} s)"
+        f"Φ* = {bound.phi:.4f} ({scenario.n} robots, T = {scenario.samples}; "
+        f"computed in {bound.solve_s:.2f} s)"
     )
     console.print(f"written: {path}", soft_wrap=True)
     return 0

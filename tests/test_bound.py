@@ -143,7 +143,7 @@ def test_bound_command_writes_strict_json(tmp_path: Path, capsys) -> None:
     assert (record["robots"], record["nominal"], record["samples"]) == (4, True, 30)
     assert record["status"] == "Solved"
     assert np.array(record["trajectories"]["u"]).shape == (4, 30, 2)
-    assert f"{expected.phi:.6g}" in capsys.readouterr().out
+    assert f"Φ* = {expected.phi:.4f}" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
