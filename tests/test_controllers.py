@@ -95,7 +95,8 @@ def test_ildmpc_terminal_constraint_is_met_with_an_exact_model(short_lane_change
 
 def test_the_pure_core_imports_no_network_ui_or_storage() -> None:
     code = (
-        "import sys, ildmpc.simulate, ildmpc.controllers, ildmpc.summary, ildmpc.formation;"
+        "import sys, ildmpc.simulate, ildmpc.controllers, ildmpc.summary, ildmpc.formation,"
+        " ildmpc.bound;"
         "print(sorted(m for m in ('zenoh', 'rich', 'sqlite3') if m in sys.modules))"
     )
     out = subprocess.run(
