@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--mcap: {target}: is a directory")
     if not target.parent.is_dir():
         raise BadInput(f"--mcap: {target.parent}: no such directory")
-    loaded = load_run(args.run_dir)
+    loaded = load_run(args.run_dir, with_bound=False)
     start = time.perf_counter()
     write = export_ros2 if args.ros2 else export_foxglove
     counts = write(loaded.data.scenario, loaded.data.iterations, target)

@@ -89,8 +89,9 @@ def _check_shapes(iterations: list[Iteration], scenario: Scenario, where: Path) 
     return None
 
 
-def load_run(run_dir: Path) -> Run:
-    """Everything the report needs from a run directory, or BadInput in one line."""
+def load_run(run_dir: Path, *, with_bound: bool = True) -> Run:
+    """Everything the report needs from a run directory, or BadInput in one line
+    (`with_bound=False`: without the centralised optimum, for readers that need none)."""
     if not run_dir.is_dir():
         raise BadInput(f"{run_dir}: not a run directory (no such directory)")
     store_path = run_dir / FILENAME
@@ -127,7 +128,7 @@ def load_run(run_dir: Path) -> Run:
             summary = json.loads((run_dir / "summary.json").read_text())
         except (OSError, ValueError) as exc:
             log.warning("%s: unreadable (%s); the report goes without it", run_dir, exc)
-    bound = optimum(scenario)
+    bound = optimum(scenario) if with_bound else None
     return Run(run_dir, meta, RunData(scenario, iterations, baseline, bound), summary, baseline_dir)
 
 
