@@ -568,7 +568,10 @@ class FoxgloveBridge:
         except BaseException:
             self._finish()
             raise
-        self.url = None if self.server is None else f"ws://{address[0]}:{self.server.port}"
+        self.url = None
+        if self.server is not None and address is not None:
+            host = f"[{address[0]}]" if ":" in address[0] else address[0]
+            self.url = f"ws://{host}:{self.server.port}"
         self.channels.run("running")
         self._thread = threading.Thread(target=self._fold, name="foxglove bridge", daemon=True)
         self._thread.start()

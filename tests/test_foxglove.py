@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import socket
 import struct
 import subprocess
 import sys
@@ -425,3 +426,15 @@ def test_export_into_a_missing_directory_is_bad_input(
     out, _ = simulated
     assert cli.main(["export", str(out), "--mcap", str(tmp_path / "no" / "x.mcap")]) == 2
     assert not (tmp_path / "no").exists()
+
+
+def test_a_taken_foxglove_port_is_bad_input(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        argv = launch_argv(tmp_path / "run", "--samples", str(SAMPLES), "--foxglove", str(port))
+        proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=PATIENCE)
+    assert proc.returncode == 2, proc.stderr
+    assert f"--foxglove: cannot listen on 127.0.0.1:{port}" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
