@@ -3,7 +3,7 @@
 Every stored iteration, on the run's timeline (sample k of iteration q logged at
 (q·(T+1) + k)·Δt from 0, as the live view and `launch --record` log it):
 
-- by default the Foxglove channels of fleetview/foxglove.py (`FleetChannels`), the same
+- by default the Foxglove channels of fleetview/channels.py (`FleetChannels`), the same
   that `watch --foxglove` serves and `launch --record` writes;
 - with `--ros2`, the same data as ROS 2 messages in CDR (profile `ros2`, written by
   mcap-ros2-support) that ROS 2's bag tools replay:
@@ -41,7 +41,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from rich.console import Console
 
 from fleetlink.options import BadInput
-from fleetview.foxglove import COUNTERS, WORLD, FleetChannels, robot_name, stored_counters
+from fleetview.channels import COUNTERS, WORLD, FleetChannels, robot_name, stored_counters
 from fleetview.plane import desired_path, world_pose
 from fleetview.report import load_run
 from ildmpc.memory import Iteration

@@ -27,7 +27,8 @@ from websockets.sync.client import ClientConnection, connect
 
 from fleetlink.session import free_endpoint
 from fleetview import export
-from fleetview.foxglove import COUNTERS, layout_json
+from fleetview.channels import COUNTERS
+from fleetview.layout import layout_json
 from fleetview.plane import world_pose
 from ildmpc.formation import scale_formation
 from ildmpc.memory import Iteration
@@ -388,7 +389,7 @@ def test_ros2_profile_matches_an_independent_cdr_encoder(
 def test_the_layout_in_deploy_opens_the_bridge_channels() -> None:
     path = REPO / "deploy" / "foxglove-layout.json"
     text = path.read_text()
-    assert text == layout_json(5), "regenerate it: python -m fleetview.foxglove --layout FILE"
+    assert text == layout_json(5), "regenerate it: python -m fleetview.layout --layout FILE"
     assert json.loads(text)["version"] == 1
     for topic in ("/scene/paths", "/scene/formation", "/robot1/pose", "/robot5/pose"):
         assert f'"{topic}"' in text, topic
