@@ -19,6 +19,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from netutil import PATIENT, REPO, launch_argv, line_starting, running, short_scenario, summary
@@ -28,9 +29,12 @@ from websockets.sync.client import ClientConnection, connect
 from fleetlink.session import free_endpoint
 from fleetview import export
 from fleetview.channels import COUNTERS
+from fleetview.foxglove import FoxgloveBridge
 from fleetview.layout import layout_json
 from fleetview.plane import world_pose
+from ildmpc import wire
 from ildmpc.formation import scale_formation
+from ildmpc.iteration import IterationSpec
 from ildmpc.memory import Iteration
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import simulate
@@ -439,3 +443,45 @@ def test_a_taken_foxglove_port_is_bad_input(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     assert f"--foxglove: cannot listen on 127.0.0.1:{port}" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+# --------------------------------------------------------------------------- the bridge alone
+
+
+def test_bridge_attached_mid_run_announces_what_it_missed_and_computes_phi(
+    tmp_path: Path,
+) -> None:
+    """The bridge fed wire messages directly (watch's case, no Zenoh): attached during
+    iteration 0 (its start and first samples missed), then a whole iteration 1. Iteration 0
+    is announced by its first later state and gets no Φ (states missing); iteration 1's
+    Φ, computed from the states, equals the in-process run's bit for bit."""
+    scenario = scale_formation(short_scenario("lane-change", SAMPLES), 2)
+    run = simulate(scenario, "ildmpc", 0).iterations  # the two DMPC runs
+    record = tmp_path / "bridge.mcap"
+    bridge = FoxgloveBridge(scenario, run_id="t", record=record)
+    keys = wire.Keys("t")
+
+    def feed(it: Iteration, first: int) -> None:
+        for k in range(first, SAMPLES + 1):
+            for i, r in enumerate(it.robots):
+                u = r.u[k - 1] if k else np.zeros(2)
+                state = wire.encode_state(i, it.q, k, r.x[k], r.rho[k], u)
+                bridge.put(wire.STATE, keys.state(i), state)
+                if k < SAMPLES:
+                    cmd = wire.encode_cmd(
+                        i, it.q, k, r.u[k], solve_ms=0.1, residual=0.0, status="solved"
+                    )
+                    bridge.put(wire.CMD, keys.cmd(i), cmd)
+
+    feed(run[0], first=3)
+    spec = IterationSpec(run[1].q, run[1].kind, run[1].controller, dict(run[1].params))
+    bridge.put(wire.CONTROL, keys.control, wire.encode_control(run[1].q, wire.START, spec=spec))
+    feed(run[1], first=0)
+    bridge.put(wire.STATE, keys.state(0), b"not msgpack")  # counted, never fatal
+    bridge.close()
+    assert bridge.unreadable == 1 and bridge.dropped == 0
+    messages = as_json(read_mcap(record)[0])
+    assert [(m["q"], m["kind"]) for m in messages["/iteration"]] == [(0, ""), (1, run[1].kind)]
+    assert len(messages["/robot1/state"]) == (SAMPLES - 2) + (SAMPLES + 1)
+    assert_phi(messages["/phi"], [run[1]])
+    assert [m["status"] for m in messages["/run"]] == ["running", "ended"]
