@@ -6,7 +6,8 @@ also holds the RMPC run in a subdirectory named by the meta's `baseline` (`rmpc/
 last iteration is then what ILDMPC's last one is drawn against.
 
 Writes `RUN_DIR/figures/*.png` and `RUN_DIR/report.md`, which embeds every figure with the
-paper's claim for it and what this run shows, and the per-iteration summary table.
+paper's claim for it and what this run shows, and the per-iteration summary table, and
+`RUN_DIR/figures/formation.gif`: the formation moving, the first iteration beside the last.
 """
 
 from __future__ import annotations
@@ -23,13 +24,13 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from fleetlink.options import BadInput
+from fleetlink.options import BadInput, shorten
 from fleetview import figures
 from fleetview.figures import RunData, label
 from ildmpc.bound import Bound, centralised_optimum
 from ildmpc.memory import Iteration
 from ildmpc.metrics import overshoot, settling_time
-from ildmpc.scenario import Scenario
+from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.summary import iteration_summary
 from runstore.store import FILENAME, IterationStore, StoreError, scenario_from_meta
 
@@ -37,6 +38,7 @@ log = logging.getLogger(__name__)
 
 FIGURE_DIR = "figures"
 REPORT = "report.md"
+ANIMATION = "formation.gif"
 DEFAULT_BASELINE = "rmpc"
 
 
@@ -87,8 +89,9 @@ def _check_shapes(iterations: list[Iteration], scenario: Scenario, where: Path) 
     return None
 
 
-def load_run(run_dir: Path) -> Run:
-    """Everything the report needs from a run directory, or BadInput in one line."""
+def load_run(run_dir: Path, *, with_bound: bool = True) -> Run:
+    """Everything the report needs from a run directory, or BadInput in one line
+    (`with_bound=False`: without the centralised optimum, for readers that need none)."""
     if not run_dir.is_dir():
         raise BadInput(f"{run_dir}: not a run directory (no such directory)")
     store_path = run_dir / FILENAME
@@ -101,7 +104,9 @@ def load_run(run_dir: Path) -> Run:
         raise BadInput(f"{store_path}: no finished iteration yet")
     try:
         scenario = scenario_from_meta(meta, where=str(store_path))
-    except StoreError as exc:
+        if isinstance(meta.get("samples"), int):  # a short run (--samples)
+            scenario = shorten(scenario, meta["samples"])
+    except (StoreError, ScenarioError) as exc:
         raise BadInput(str(exc)) from None
     if problem := _check_shapes(iterations, scenario, store_path):
         raise BadInput(problem)
@@ -123,7 +128,7 @@ def load_run(run_dir: Path) -> Run:
             summary = json.loads((run_dir / "summary.json").read_text())
         except (OSError, ValueError) as exc:
             log.warning("%s: unreadable (%s); the report goes without it", run_dir, exc)
-    bound = optimum(scenario)
+    bound = optimum(scenario) if with_bound else None
     return Run(run_dir, meta, RunData(scenario, iterations, baseline, bound), summary, baseline_dir)
 
 
@@ -518,6 +523,18 @@ def make_report(run_dir: Path) -> Path:
             f"- **This run**: {ours[spec.key]}",
             "",
         ]
+    gif = figures.animation(d, fig_dir / ANIMATION)
+    side = "the first iteration beside the last" if len(d.iterations) > 1 else "its one iteration"
+    lines += [
+        f"## {len(FIGURES) + 1}. The formation moving",
+        "",
+        f"![The formation along its path, {side}]({FIGURE_DIR}/{gif.name})",
+        "",
+        f"- {side.capitalize()}: every robot's desired path (dashed), its track so far, where "
+        "it is, and a line to each robot it is connected to "
+        f"([{gif.name}]({FIGURE_DIR}/{gif.name})).",
+        "",
+    ]
     path = run.directory / REPORT
     path.write_text("\n".join(lines))
     return path
