@@ -18,7 +18,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 from matplotlib import colors as mcolors
 from matplotlib.axes import Axes
@@ -26,7 +25,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from PIL import Image
 
+from fleetview.plane import robot_colours, world_positions
+from ildmpc.bound import Bound
 from ildmpc.memory import INITIAL, LEARNING, FloatArray, Iteration, RobotTrajectory
 from ildmpc.scenario import Scenario
 
@@ -39,6 +41,7 @@ CONTROLLER_STYLE = {
     "dmpc": {"color": "0.55", "linestyle": ":"},
 }
 CONTROLLER_NAME = {"ildmpc": "ILDMPC", "rmpc": "RMPC", "dmpc": "DMPC"}
+OPTIMUM_STYLE = {"color": "#2e7d32", "linestyle": "-."}  # Φ*, which no controller is
 EDGE_COLOUR = "#3b4cc0"  # pairs of robots are not robots: one neutral blue for all
 TARGET_COLOUR = "#d4a017"
 
@@ -53,6 +56,7 @@ class RunData:
     scenario: Scenario
     iterations: list[Iteration]  # the run's own, in q order
     baseline: Iteration | None = None  # RMPC's run beside it (a compare run), if any
+    bound: Bound | None = None  # the centralised optimum Φ* of the run's scenario
 
     @property
     def time(self) -> FloatArray:
@@ -105,16 +109,6 @@ def label(it: Iteration) -> str:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def robot_colours(n: int) -> list[str]:
-    """One colour per robot, the same in every figure and for every fleet size: tab10's
-    ten, then their light partners from tab20, then round again."""
-    strong = matplotlib.colormaps["tab10"]
-    pairs = matplotlib.colormaps["tab20"]
-    palette = [mcolors.to_hex(strong(k)) for k in range(10)]
-    palette += [mcolors.to_hex(pairs(2 * k + 1)) for k in range(10)]
-    return [palette[i % len(palette)] for i in range(n)]
 
 
 def shades(colour: str, count: int, lightest: float = 0.75) -> list[tuple[float, ...]]:
@@ -351,7 +345,8 @@ def path_parameters(data: RunData, path: Path) -> Path:
 
 def phi(data: RunData, path: Path) -> Path:
     """Φ^q over every run (left), the learning iterations alone (middle: their change is
-    small beside the initial runs'), and each robot's share Φ_i^q (right)."""
+    small beside the initial runs'), and each robot's share Φ_i^q (right); the centralised
+    optimum Φ* as a line on the first."""
     n = data.scenario.n
     colours = robot_colours(n)
     learn = data.learning
@@ -404,6 +399,11 @@ def phi(data: RunData, path: Path) -> Path:
         total.axhline(data.baseline.phi, **CONTROLLER_STYLE["rmpc"], lw=1.2)
         handles.append(
             Line2D([], [], **CONTROLLER_STYLE["rmpc"], label=f"RMPC: {data.baseline.phi:.4g}")
+        )
+    if data.bound is not None:  # not on the zoom, whose point is the learning steps' size
+        total.axhline(data.bound.phi, **OPTIMUM_STYLE, lw=1.2)
+        handles.append(
+            Line2D([], [], **OPTIMUM_STYLE, label=f"centralised optimum Φ*: {data.bound.phi:.4g}")
         )
     if not learn and not data.initial:
         total.plot(qs, [it.phi for it in data.iterations], "o", color="black")
@@ -524,24 +524,6 @@ def solve_time(data: RunData, path: Path) -> Path:
 # --------------------------------------------------------------------------- Figs. 8/14
 
 
-def travel_angle(scenario: Scenario, i: int, rho: FloatArray) -> FloatArray:
-    """Heading of robot i's direction of travel along its path (ρ may run backwards)."""
-    robot = scenario.robots[i]
-    angle = robot.path.tangent_angle(rho)
-    return angle + np.pi if robot.rho_rate < 0 else angle
-
-
-def world_positions(
-    scenario: Scenario, i: int, r: RobotTrajectory
-) -> tuple[FloatArray, FloatArray]:
-    """Γ_i(ρ_i) displaced by the error (x_i, y_i) rotated into the path's travel frame."""
-    px, py = scenario.robots[i].path.point(r.rho)
-    phi_t = travel_angle(scenario, i, r.rho)
-    c, s = np.cos(phi_t), np.sin(phi_t)
-    ex, ey = r.x[:, 0], r.x[:, 1]
-    return px + c * ex - s * ey, py + s * ex + c * ey
-
-
 SNAPSHOT_MARKERS = ("o", "s", "^", "v", "D")
 
 
@@ -613,3 +595,72 @@ def paths(data: RunData, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.set_title(f"Paths in the plane, {label(it)} — {scenario.name}")
     return save(fig, path)
+
+
+# --------------------------------------------------------------------------- animation
+
+ANIMATION_FRAMES = 40  # at most: a few seconds to draw, a GIF of a few hundred kB
+ANIMATION_DPI = 80
+
+
+def animation(data: RunData, path: Path) -> Path:
+    """A GIF of the formation moving along its path: the first iteration beside the last,
+    each robot with its desired path (dashed), its track so far, where it is now, and a
+    line to each robot it is connected to. Drawn once on Agg, then only moved per frame."""
+    scenario = data.scenario
+    n = scenario.n
+    colours = robot_colours(n)
+    shown = [data.iterations[0], data.final] if len(data.iterations) > 1 else [data.final]
+    world = [[world_positions(scenario, i, it.robots[i]) for i in range(n)] for it in shown]
+    xs = np.concatenate([w[0] for ws in world for w in ws])
+    ys = np.concatenate([w[1] for ws in world for w in ws])
+    pad = 0.05 * max(np.ptp(xs), np.ptp(ys), 1e-9)
+    fig = new_figure(5.2 * len(shown), 4.4)
+    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    pairs = [(i, j) for i, j, _ in data.edges()]
+    moving = []
+    for ax, it, ws in zip(axes, shown, world, strict=True):
+        for i in range(n):
+            grid_rho = np.linspace(
+                float(np.min(it.robots[i].rho)), float(np.max(it.robots[i].rho)), 200
+            )
+            gx, gy = scenario.robots[i].path.point(grid_rho)
+            ax.plot(gx, gy, color=colours[i], lw=0.8, ls="--", alpha=0.6)
+        edges = [ax.plot([], [], color=EDGE_COLOUR, lw=1.0, alpha=0.7)[0] for _ in pairs]
+        tracks = [ax.plot([], [], color=colours[i], lw=1.6)[0] for i in range(n)]
+        dots = [
+            ax.plot([], [], "o", ms=6, color=colours[i], mec="black", mew=0.6)[0] for i in range(n)
+        ]
+        clock = ax.text(0.02, 0.96, "", transform=ax.transAxes, va="top", fontsize=9)
+        ax.set_xlim(xs.min() - pad, xs.max() + pad)
+        ax.set_ylim(ys.min() - pad, ys.max() + pad)
+        ax.set_title(f"{label(it)} (Φ = {it.phi:.4g})", fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.grid(alpha=0.3)
+        moving.append((ws, edges, tracks, dots, clock))
+    fig.suptitle(f"The formation along its path — {scenario.name}", fontsize=11)
+    # Draw the still parts once (layout included), then per frame only the moving ones.
+    fig.set_dpi(ANIMATION_DPI)
+    canvas = fig.canvas
+    canvas.draw()
+    fig.set_layout_engine("none")
+    background = canvas.copy_from_bbox(fig.bbox)
+    samples = scenario.samples
+    step = max(1, math.ceil((samples + 1) / ANIMATION_FRAMES))
+    frames = []
+    for k in [*range(0, samples + 1, step), *([samples] if samples % step else [])]:
+        canvas.restore_region(background)
+        for ax, (ws, edges, tracks, dots, clock) in zip(axes, moving, strict=True):
+            for (i, j), edge in zip(pairs, edges, strict=True):
+                edge.set_data([ws[i][0][k], ws[j][0][k]], [ws[i][1][k], ws[j][1][k]])
+            for i in range(n):
+                tracks[i].set_data(ws[i][0][: k + 1], ws[i][1][: k + 1])
+                dots[i].set_data([ws[i][0][k]], [ws[i][1][k]])
+            clock.set_text(f"t = {k * scenario.dt:.1f} s")
+            for artist in (*edges, *tracks, *dots, clock):
+                ax.draw_artist(artist)
+        frames.append(Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB"))
+    frames = [f.quantize(colors=64, method=Image.Quantize.FASTOCTREE) for f in frames]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
+    return path

@@ -6,7 +6,8 @@ also holds the RMPC run in a subdirectory named by the meta's `baseline` (`rmpc/
 last iteration is then what ILDMPC's last one is drawn against.
 
 Writes `RUN_DIR/figures/*.png` and `RUN_DIR/report.md`, which embeds every figure with the
-paper's claim for it and what this run shows, and the per-iteration summary table.
+paper's claim for it and what this run shows, and the per-iteration summary table, and
+`RUN_DIR/figures/formation.gif`: the formation moving, the first iteration beside the last.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from fleetlink.options import BadInput
+from fleetlink.options import BadInput, shorten
 from fleetview import figures
 from fleetview.figures import RunData, label
+from ildmpc.bound import Bound, centralised_optimum
 from ildmpc.memory import Iteration
 from ildmpc.metrics import overshoot, settling_time
-from ildmpc.scenario import Scenario
+from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.summary import iteration_summary
 from runstore.store import FILENAME, IterationStore, StoreError, scenario_from_meta
 
@@ -36,6 +38,7 @@ log = logging.getLogger(__name__)
 
 FIGURE_DIR = "figures"
 REPORT = "report.md"
+ANIMATION = "formation.gif"
 DEFAULT_BASELINE = "rmpc"
 
 
@@ -86,8 +89,9 @@ def _check_shapes(iterations: list[Iteration], scenario: Scenario, where: Path) 
     return None
 
 
-def load_run(run_dir: Path) -> Run:
-    """Everything the report needs from a run directory, or BadInput in one line."""
+def load_run(run_dir: Path, *, with_bound: bool = True) -> Run:
+    """Everything the report needs from a run directory, or BadInput in one line
+    (`with_bound=False`: without the centralised optimum, for readers that need none)."""
     if not run_dir.is_dir():
         raise BadInput(f"{run_dir}: not a run directory (no such directory)")
     store_path = run_dir / FILENAME
@@ -100,7 +104,9 @@ def load_run(run_dir: Path) -> Run:
         raise BadInput(f"{store_path}: no finished iteration yet")
     try:
         scenario = scenario_from_meta(meta, where=str(store_path))
-    except StoreError as exc:
+        if isinstance(meta.get("samples"), int):  # a short run (--samples)
+            scenario = shorten(scenario, meta["samples"])
+    except (StoreError, ScenarioError) as exc:
         raise BadInput(str(exc)) from None
     if problem := _check_shapes(iterations, scenario, store_path):
         raise BadInput(problem)
@@ -122,7 +128,18 @@ def load_run(run_dir: Path) -> Run:
             summary = json.loads((run_dir / "summary.json").read_text())
         except (OSError, ValueError) as exc:
             log.warning("%s: unreadable (%s); the report goes without it", run_dir, exc)
-    return Run(run_dir, meta, RunData(scenario, iterations, baseline), summary, baseline_dir)
+    bound = optimum(scenario) if with_bound else None
+    return Run(run_dir, meta, RunData(scenario, iterations, baseline, bound), summary, baseline_dir)
+
+
+def optimum(scenario: Scenario) -> Bound | None:
+    """Φ* of the run's scenario (pure core, a fraction of a second), or None if the solver
+    could not vouch for it: a report must not quote an inaccurate yardstick."""
+    bound = centralised_optimum(scenario)
+    if not bound.solved:
+        log.warning("no centralised optimum for the report: the solver says %s", bound.status)
+        return None
+    return bound
 
 
 # --------------------------------------------------------------------------- the paper
@@ -319,6 +336,8 @@ def ours_phi(d: RunData, sim: int | None, summary: dict[str, Any] | None) -> str
             )
     if d.baseline is not None:
         text += f" RMPC: {d.baseline.phi:.4g}."
+    if d.bound is not None:
+        text += " " + ours_optimum(d, d.bound)
     if summary is not None and "converged" in summary:
         text += f" Converged (relative change below tolerance): {bool(summary['converged'])}."
     paper = {1: 0.9515, 2: 1.08076}.get(sim or 0)
@@ -328,6 +347,32 @@ def ours_phi(d: RunData, sim: int | None, summary: dict[str, Any] | None) -> str
             "so the absolute values are not expected to match; the trend is what compares."
         )
     return text
+
+
+def gap_closed(best: float, last: float, optimum: float) -> float | None:
+    """The share of the gap from the best initial run to Φ* that learning closed, or None
+    when the best initial run already sits at Φ* (no gap to close)."""
+    gap = best - optimum
+    return (best - last) / gap if gap > 0 else None
+
+
+def ours_optimum(d: RunData, bound: Bound) -> str:
+    star = bound.phi
+    text = f"Centralised optimum Φ* = {star:.4g} (ildmpc.bound: true model, known disturbance)"
+    if star <= 0:
+        return text + "."
+    text += f"; last Φ/Φ* = {d.final.phi / star:.3f}"
+    best = d.best_initial
+    if d.learning and best is not None:
+        share = gap_closed(best.phi, d.final.phi, star)
+        if share is not None:
+            text += (
+                f"; share of the gap from the best initial run (Φ/Φ* = {best.phi / star:.3f}) "
+                f"closed: {100 * share:.1f} %"
+            )
+    if d.baseline is not None:
+        text += f"; RMPC Φ/Φ* = {d.baseline.phi / star:.3f}"
+    return text + "."
 
 
 def ours_solve_time(d: RunData) -> str:
@@ -455,6 +500,8 @@ def make_report(run_dir: Path) -> Path:
             f"- wall time {run.summary.get('wall_s', float('nan')):.2f} s, "
             f"converged: {run.summary.get('converged')}"
         )
+    if d.bound is not None:
+        lines.append(f"- centralised optimum Φ* = {d.bound.phi:.4f} (the least Φ possible)")
     for key in ("seed", "impairments"):
         if meta.get(key) is not None:
             lines.append(f"- {key}: `{json.dumps(meta[key])}`")
@@ -476,6 +523,18 @@ def make_report(run_dir: Path) -> Path:
             f"- **This run**: {ours[spec.key]}",
             "",
         ]
+    gif = figures.animation(d, fig_dir / ANIMATION)
+    side = "the first iteration beside the last" if len(d.iterations) > 1 else "its one iteration"
+    lines += [
+        f"## {len(FIGURES) + 1}. The formation moving",
+        "",
+        f"![The formation along its path, {side}]({FIGURE_DIR}/{gif.name})",
+        "",
+        f"- {side.capitalize()}: every robot's desired path (dashed), its track so far, where "
+        "it is, and a line to each robot it is connected to "
+        f"([{gif.name}]({FIGURE_DIR}/{gif.name})).",
+        "",
+    ]
     path = run.directory / REPORT
     path.write_text("\n".join(lines))
     return path

@@ -13,9 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib import image
+from PIL import Image
 
-from fleetview.figures import RunData, world_positions
+from fleetview.figures import RunData
+from fleetview.plane import world_positions
 from fleetview.report import FIGURE_DIR, FIGURES, REPORT
+from ildmpc.bound import centralised_optimum
 from ildmpc.scenario import load_scenario
 from orchestrator.cli import main
 from runstore.store import IterationStore, scenario_from_meta
@@ -89,6 +92,12 @@ def test_compare_records_both_runs(compare_run: Path) -> None:
     assert result["ildmpc"]["phi_final"] == learning[-1].phi
     assert result["rmpc"]["phi_final"] == robust[-1].phi
     assert json.loads((compare_run / "rmpc" / "summary.json").read_text())["controller"] == "rmpc"
+    # The centralised optimum stands beside them, below every controller.
+    star = result["bound"]["phi"]
+    assert star == pytest.approx(centralised_optimum(scenario_from_meta(meta)).phi, rel=1e-9)
+    for name in ("ildmpc", "dmpc", "rmpc"):
+        assert result[name]["phi_final"] >= star
+        assert result[name]["phi_over_bound"] == pytest.approx(result[name]["phi_final"] / star)
 
 
 def test_simulate_prints_the_report_command(
@@ -140,6 +149,12 @@ def test_compare_report_has_every_figure(compare_run: Path) -> None:
     _, robust = read_store(compare_run / "rmpc" / "memory.sqlite")
     assert f"| {learning[-1].q} | learning | ildmpc | {learning[-1].phi:.4f} |" in report
     assert f"RMPC: {robust[-1].phi:.4g}." in report
+    # Φ* and the share of the gap from the best initial run that learning closed.
+    star = json.loads((compare_run / "compare.json").read_text())["bound"]["phi"]
+    best = min(it.phi for it in learning if it.kind == "initial")
+    closed = 100 * (best - learning[-1].phi) / (best - star)
+    assert f"centralised optimum Φ* = {star:.4f}" in report
+    assert f"closed: {closed:.1f} %" in report
 
 
 def test_report_command_on_a_simulate_run(
@@ -222,3 +237,24 @@ def test_world_positions_follow_the_path_frame() -> None:
     heading = robot.path.tangent_angle(rho)
     along = (x - px) * np.cos(heading) + (y - py) * np.sin(heading)
     assert np.allclose(along, 0.0)
+
+
+def test_report_animates_the_first_and_the_last_iteration(simulate_run: Path) -> None:
+    assert main(["report", str(simulate_run)]) == 0
+    report = (simulate_run / REPORT).read_text()
+    gif = simulate_run / FIGURE_DIR / "formation.gif"
+    assert f"]({FIGURE_DIR}/formation.gif)" in report
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames > 10
+        width, height = im.size
+        assert width > 1.8 * height  # two panels side by side
+        im.seek(0)
+        first = np.asarray(im.convert("RGB")).copy()
+        im.seek(im.n_frames - 1)
+        last = np.asarray(im.convert("RGB"))
+    assert (first != last).any(axis=2).mean() > 0.001  # the robots moved
+    # Both panels: the robots' colours appear left and right of the middle.
+    half = width // 2
+    blue = np.array([0x1F, 0x77, 0xB4])
+    near = np.abs(last.astype(int) - blue).sum(axis=2) < 40
+    assert near[:, :half].any() and near[:, half:].any()
