@@ -450,17 +450,33 @@ def test_a_run_with_every_link_lossy_and_late_is_the_in_process_radio_run_to_the
     config = radio_from_dict(tomllib.loads(radio.read_text())["radio"], scenario)
     expected = simulate_radio(scenario, "ildmpc", 1, config)
     assert phis(s) == [it.phi for it in expected.iterations]
-    # Counted by the plant (in its states) and by the agents (in their commands). On a
-    # machine loaded enough that a command reaches the orchestrator more than its grace
-    # after the iteration's last state, the orchestrator goes on without it (and says so).
-    counted = [n for n in DEGRADATION if n not in ("stale_plans", "states_predicted")]
-    if "never reached the orchestrator" not in s["stderr"]:
-        counted = list(DEGRADATION)
-    for entry, it in zip(s["iterations"], expected.iterations, strict=True):
-        for name in counted:
+    assert_counts_equal(s, expected.iterations)
+    assert s["messages_rejected"]["fleet"] == 0  # no late plan is mistaken for a stale one
+
+
+def assert_counts_equal(s: dict, expected: list) -> None:
+    """Every count of the networked run — by the plant (in its states) and by the agents
+    (in their commands, which the orchestrator waits for even when the plant held them) —
+    is the in-process run's, per iteration and robot."""
+    for entry, it in zip(s["iterations"], expected, strict=True):
+        assert entry["commands_missing"] == 0, entry["q"]
+        for name in DEGRADATION:
             want = [getattr(r, name) for r in it.robots]
             assert entry["per_robot"][name] == want, (entry["q"], name, s.get("restarts"))
-    assert s["messages_rejected"]["fleet"] == 0  # no late plan is mistaken for a stale one
+
+
+def test_counts_at_40_percent_loss_on_every_link_are_the_in_process_radio_runs(
+    tmp_path: Path,
+) -> None:
+    """Many commands are held here (their plant copy lost): their direct copies reach the
+    orchestrator after the state that says so, and still count (issue 9, case 6)."""
+    s = launched(tmp_path / "run", "--loss", "0.4", "--impair", "all", "--seed", "3")
+    scenario = short_scenario("lane-change", 30)
+    config = radio_from_dict({"loss": 0.4, "impair": "all", "seed": 3}, scenario)
+    expected = simulate_radio(scenario, "ildmpc", 1, config)
+    assert phis(s) == [it.phi for it in expected.iterations]
+    assert s["degradation"]["held_commands"] > 0
+    assert_counts_equal(s, expected.iterations)
 
 
 def test_the_in_process_radio_run_without_impairment_is_simulate() -> None:

@@ -149,6 +149,7 @@ def test_each_stop_signal_stops_the_fleet_and_the_run_resumes(tmp_path: Path, si
     assert [it["phi"] for it in summary(out)["iterations"]] == stored_phis(out)
 
 
+@pytest.mark.slow
 def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
     """Short runs, chained: launch, SIGTERM at a random moment, check the exit status, that
     no process is left and that the store holds a prefix of the uninterrupted run; then
@@ -167,7 +168,7 @@ def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
     expected = stored_phis(reference)
     assert len(expected) == 4  # 2 initial runs, 2 learning iterations
 
-    hits, outcomes, runs = 0, {"stopped": 0, "before the handler": 0, "finished": 0}, 0
+    hits, outcomes, runs = 0, {"stopped": 0, "no handler": 0, "finished": 0}, 0
     out: Path | None = None
     for attempt in range(150):  # bounded: each attempt is one process
         if hits == 50:
@@ -194,10 +195,11 @@ def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
             outcomes["stopped"] += 1
             assert "Traceback" not in stderr and "stopped by SIGTERM" in stderr, stderr
         elif proc.returncode == -signal.SIGTERM:
-            # Before the interpreter ran the first line of __main__: the default action,
-            # and nothing was started or written yet.
-            outcomes["before the handler"] += 1
-            assert after == before
+            # The default action: before the interpreter ran the first line of __main__
+            # (nothing started or written yet), or after the run's end, while the
+            # interpreter finalizes (everything written, every child gone).
+            outcomes["no handler"] += 1
+            assert after in (before, expected)
         else:
             assert proc.returncode == 0, (attempt, proc.returncode, stderr)
             outcomes["finished"] += 1
