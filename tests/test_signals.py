@@ -180,17 +180,22 @@ def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
             out = tmp_path / f"run{runs}"
             argv = launch_argv(out, *scenario_args)
         before = stored_phis(out)
+        at_signal: int | None = None
         with running(argv) as proc:
             try:
                 proc.wait(timeout=rng.uniform(0.0, duration))
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGTERM)
+                at_signal = len(stored_phis(out))
                 hits += 1
             _, stderr = proc.communicate(timeout=TIMEOUT)
             assert group_members(proc.pid) == [], f"attempt {attempt}: a process was left"
         after = stored_phis(out)
         assert after[: len(before)] == before, f"attempt {attempt}: a stored iteration changed"
         assert after == expected[: len(after)], f"attempt {attempt}: {after} vs {expected}"
+        # A signal is not ignored: after it, at most the iteration being stored is added.
+        if at_signal is not None:
+            assert len(after) <= at_signal + 1, f"attempt {attempt}: the run went on"
         if proc.returncode == 128 + signal.SIGTERM:
             outcomes["stopped"] += 1
             assert "Traceback" not in stderr and "stopped by SIGTERM" in stderr, stderr
