@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ildmpc.memory import StoredIteration
+from ildmpc.feedforward import Reference, whole_iteration_reference
+from ildmpc.memory import Iteration, StoredIteration
 from ildmpc.model import LinearModel, nominal_model, uncertain_matrices
 from ildmpc.scenario import RobotSpec, Scenario
 
@@ -90,15 +91,34 @@ def select_safe_set(stored: Sequence[StoredIteration], size: int) -> list[Stored
     return sorted(stored, key=lambda s: (s.fleet_phi, -s.q))[:size]
 
 
+@dataclass(frozen=True)
+class Learned:
+    """What a learning iteration's controller is built from."""
+
+    model: LinearModel
+    safe_set: list[StoredIteration]  # best first
+    offsets: FloatArray  # (T, 3) the best iteration's one-step error under the model
+    reference: Reference  # the trajectory the iteration tracks (ildmpc.feedforward)
+
+
 @dataclass
 class RobotLearner:
-    """One robot's iteration memory and what it has learned from it."""
+    """One robot's iteration memory, its neighbours' path parameters in the same
+    iterations, and what it has learned from them."""
 
     scenario: Scenario
     robot: int
     stored: list[StoredIteration] = field(default_factory=list)
     lam: FloatArray = field(default_factory=lambda: np.zeros(2))
     last_identification: Identification | None = None
+    # ρ_j^q of the robots whose path parameters enter its coupling terms, by (j, q).
+    neighbour_rho: dict[tuple[int, int], FloatArray] = field(default_factory=dict)
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        """The robots whose stored ρ the whole-iteration plan needs: N_i and the robots
+        that use robot i's information (the cooperative controller's coupling terms)."""
+        return tuple(sorted({j for j, _ in self.scenario.coupling_terms(self.robot, True)}))
 
     def remember(self, it: StoredIteration) -> None:
         if any(s.q == it.q for s in self.stored):
@@ -106,8 +126,37 @@ class RobotLearner:
         self.stored.append(it)
         self.stored.sort(key=lambda s: s.q)
 
-    def learn(self) -> tuple[LinearModel, list[StoredIteration], FloatArray]:
-        """Model, safe set and prediction offsets for the next learning iteration."""
+    def remember_neighbour(self, j: int, q: int, rho: FloatArray) -> None:
+        self.neighbour_rho[(j, q)] = rho
+
+    def remember_iteration(self, it: Iteration) -> None:
+        """A finished iteration of the fleet: this robot's own record and its neighbours'
+        path parameters (what an agent fetches from `memory/<i>/<q>` and `memory/<j>/<q>`)."""
+        self.remember(it.robot_memory(self.robot))
+        for j in self.neighbours:
+            self.remember_neighbour(j, it.q, it.robots[j].rho)
+
+    def missing_neighbours(self, before: int) -> list[tuple[int, int]]:
+        """(j, q) for every neighbour j and iteration q < before it has no ρ of yet."""
+        return [
+            (j, q)
+            for q in range(before)
+            for j in self.neighbours
+            if (j, q) not in self.neighbour_rho
+        ]
+
+    def _coupling_targets(self, q: int) -> FloatArray:
+        """Targets ρ_j^q + c of this robot's coupling terms (j, c) in iteration q, (n_c, T+1)."""
+        terms = self.scenario.coupling_terms(self.robot, True)
+        missing = sorted({j + 1 for j, _ in terms if (j, q) not in self.neighbour_rho})
+        if missing:
+            raise ValueError(
+                f"robot {self.robot + 1}: no path parameters of robots {missing} in iteration {q}"
+            )
+        return np.stack([self.neighbour_rho[(j, q)] + c for j, c in terms])
+
+    def learn(self) -> Learned:
+        """Model, safe set, prediction offsets and reference for the next learning iteration."""
         spec = self.scenario.robots[self.robot]
         settings = self.scenario.controller
         ident = identify_uncertainty(
@@ -117,12 +166,28 @@ class RobotLearner:
         self.lam = ident.lam
         model = nominal_model(spec, self.scenario.dt, self.lam)
         safe_set = select_safe_set(self.stored, settings.safe_set_size)
-        offsets = prediction_residuals(model, safe_set[0])
+        best = safe_set[0]
+        offsets = prediction_residuals(model, best)
+        # A safe set of several iterations spans its terminal set from the stored points
+        # themselves: the reference then stays the best iteration.
+        step = settings.feedforward_step if settings.safe_set_size == 1 else 0.0
+        targets = self._coupling_targets(best.q) if step > 0 else np.zeros((0, len(best.rho)))
+        reference = whole_iteration_reference(
+            model,
+            best,
+            offsets,
+            targets,
+            u_max=self.scenario.u_max,
+            epsilon=settings.input_regularisation,
+            step=step,
+        )
         log.debug(
-            "robot %d: λ̂ = %s (updated %s), safe set %s",
+            "robot %d: λ̂ = %s (updated %s), safe set %s, reference gain %.3g (%s)",
             self.robot + 1,
             self.lam,
             ident.updated,
             [s.q for s in safe_set],
+            reference.gain,
+            reference.status,
         )
-        return model, safe_set, offsets
+        return Learned(model, safe_set, offsets, reference)

@@ -724,8 +724,8 @@ def simulate_radio(
             tr.x[samples], tr.rho[samples] = x_true[samples][i], rho_true[samples][i]
         it = Iteration(q, spec.kind, spec.controller, trs, params=dict(spec.params))
         it.evaluate(scenario)
-        for i, learner in enumerate(learners):
-            learner.remember(it.robot_memory(i))
+        for learner in learners:
+            learner.remember_iteration(it)
         result.iterations.append(it)
     result.converged = schedule.converged(result.iterations)
     result.wall_s = time.perf_counter() - start

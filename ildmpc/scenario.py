@@ -104,6 +104,9 @@ class ControllerSettings:
     terminal_penalty: float = 1e6  # quadratic penalty on the terminal-constraint slack
     safe_set_size: int = 1  # stored iterations whose states span the terminal set
     cooperation_step: float = 0.5  # ILDMPC moves this far from candidate to proposal (≤ ½)
+    # Between iterations: how far the reference moves from the best iteration towards the
+    # whole-iteration proposal (≤ ½ for the guarantee; 0: track the best iteration itself).
+    feedforward_step: float = 0.5
     uncertainty_bound: float = 0.5  # |λ_s| ≤ bound, known to the controllers
 
 
@@ -134,6 +137,15 @@ class Scenario:
     def out_neighbours(self, j: int) -> tuple[int, ...]:
         """The robots that use robot j's information: {i : a_ij = 1}."""
         return tuple(int(i) for i in np.flatnonzero(self.adjacency[:, j]))
+
+    def coupling_terms(self, i: int, cooperative: bool) -> list[tuple[int, float]]:
+        """The coupling terms (ρ_i − ρ_j − c)² robot i weighs, as pairs (j, c): its own,
+        Σ_{j∈N_i} (ρ_i − ρ_j − ρ_ij^r)², and, if cooperative, those its path parameter
+        moves in the costs of the robots that use it, (ρ_j − ρ_i − ρ_ji^r)², c = −ρ_ji^r."""
+        terms = [(j, float(self.rho_ref[i, j])) for j in self.neighbours(i)]
+        if cooperative:
+            terms += [(j, -float(self.rho_ref[j, i])) for j in self.out_neighbours(i)]
+        return terms
 
     def nominal(self) -> Scenario:
         """The same scenario with uncertainty and disturbance switched off."""
@@ -291,6 +303,7 @@ _CONTROLLER = [
     "terminal_penalty",
     "safe_set_size",
     "cooperation_step",
+    "feedforward_step",
     "uncertainty_bound",
 ]
 
@@ -329,6 +342,9 @@ def _controller(reader: _Reader) -> ControllerSettings:
         safe_set_size=reader.integer("safe_set_size", d.safe_set_size, minimum=1),
         cooperation_step=reader.number(
             "cooperation_step", d.cooperation_step, positive=True, maximum=1.0
+        ),
+        feedforward_step=reader.number(
+            "feedforward_step", d.feedforward_step, minimum=0.0, maximum=1.0
         ),
         uncertainty_bound=reader.number(
             "uncertainty_bound", d.uncertainty_bound, minimum=0.0, maximum=0.99

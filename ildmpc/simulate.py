@@ -85,8 +85,8 @@ def simulate(
     while (spec := schedule.next(result.iterations)) is not None:
         controllers = [make_controller(scenario, i, spec, learners[i]) for i in range(scenario.n)]
         it = run_iteration(scenario, plant, controllers, spec)
-        for i, learner in enumerate(learners):
-            learner.remember(it.robot_memory(i))
+        for learner in learners:
+            learner.remember_iteration(it)
         result.iterations.append(it)
         if on_iteration is not None:
             on_iteration(it)

@@ -88,7 +88,7 @@ def test_ildmpc_terminal_constraint_is_met_with_an_exact_model(short_lane_change
     assert worst < 1e-3  # the slack of a 1e6 quadratic penalty, not a violated constraint
     learner = RobotLearner(s, 0)
     for it in result.iterations[:2]:
-        learner.remember(it.robot_memory(0))
+        learner.remember_iteration(it)
     ctrl = make_controller(s, 0, IterationSpec(2, "learning", "ildmpc"), learner)
     assert ctrl.safe_set[0].fleet_phi == min(it.phi for it in result.iterations[:2])
 

@@ -302,7 +302,7 @@ def test_own_state_following_ildmpc_predicts_the_uncertain_disturbed_plant_exact
     robot = 1
     learner = RobotLearner(scenario, robot)
     for it in history.iterations:
-        learner.remember(it.robot_memory(robot))
+        learner.remember_iteration(it)
     spec = IterationSpec(len(history.iterations), LEARNING, "ildmpc")
     controller = make_controller(scenario, robot, spec, learner)
     following, nominal = OwnState(scenario, robot), OwnState(scenario, robot)

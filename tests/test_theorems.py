@@ -8,8 +8,9 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
+from ildmpc.formation import GRAPHS, make_graph
 from ildmpc.memory import INITIAL, LEARNING
-from ildmpc.scenario import load_scenario, scenario_from_dict
+from ildmpc.scenario import PATH_KINDS, load_scenario, scenario_from_dict
 from ildmpc.simulate import RunResult, simulate
 
 pytestmark = pytest.mark.slow
@@ -53,15 +54,31 @@ def test_final_ildmpc_beats_dmpc_and_rmpc(runs) -> None:
     assert final < robust.iterations[-1].phi
 
 
-def random_scenario(seed: int):
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(2, 5))
+GRAPH_KINDS = ("directed-ring", *GRAPHS)
+
+
+def random_graph(rng: np.random.Generator, n: int, seed: int) -> np.ndarray:
+    """One of every graph kind: a ring with some reverse edges (directed), or one of
+    `ildmpc.formation`'s (ring, ring with chords, random geometric)."""
+    kind = GRAPH_KINDS[int(rng.integers(len(GRAPH_KINDS)))]
+    if kind != "directed-ring":
+        return make_graph(kind, n, seed)
     adj = np.zeros((n, n), dtype=int)
     for i in range(n):
         adj[i, (i + 1) % n] = 1
         if rng.random() < 0.5:
             adj[i, (i - 1) % n] = 1
     np.fill_diagonal(adj, 0)
+    return adj
+
+
+def random_scenario(seed: int, iterations: int = 6):
+    """3–7 robots, every graph and path kind, random speeds, weights, bounds, uncertainty
+    and disturbance."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 8))
+    adj = random_graph(rng, n, seed)
+    path = PATH_KINDS[int(rng.integers(len(PATH_KINDS)))]
     robots = [
         {
             "x0": list(rng.uniform(-0.4, 0.4, 3)),
@@ -75,8 +92,9 @@ def random_scenario(seed: int):
                 [float(rng.uniform(0, 0.2)), float(rng.integers(0, 3)), float(rng.uniform(0, 2))]
                 for _ in range(3)
             ],
+            "path": {"radius": 0.25 * (i + 1)} if path == "circle" else {},
         }
-        for _ in range(n)
+        for i in range(n)
     ]
     return scenario_from_dict(
         {
@@ -85,8 +103,9 @@ def random_scenario(seed: int):
             "samples": int(rng.integers(30, 60)),
             "horizon": int(rng.integers(3, 12)),
             "u_max": float(rng.uniform(0.5, 2.5)),
-            "iterations": 6,
+            "iterations": iterations,
             "adjacency": adj.tolist(),
+            "path": {"kind": path},
             "robots": robots,
         },
         source=f"<random scenario {seed}>",

@@ -488,7 +488,7 @@ def test_plan_sources_cover_every_controller_and_match_the_relay() -> None:
         for j in range(scenario.n):
             assert (j in sources) == (i in wire.plan_receivers(scenario, j))
         learner = RobotLearner(short, i)
-        learner.remember(memory.robot_memory(i))
+        learner.remember_iteration(memory)
         for spec in (
             IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5}),
             IterationSpec(0, INITIAL, "rmpc", {"input_weight": 0.5}),

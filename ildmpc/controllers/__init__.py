@@ -27,8 +27,15 @@ def make_controller(
 ) -> RobotController:
     """Robot `robot`'s controller for iteration `spec`, from its own memory only."""
     if spec.controller == "ildmpc":
-        model, safe_set, offsets = learner.learn()
-        return ILDMPCController(scenario, robot, model, safe_set=safe_set, offsets=offsets)
+        learned = learner.learn()
+        return ILDMPCController(
+            scenario,
+            robot,
+            learned.model,
+            safe_set=learned.safe_set,
+            offsets=learned.offsets,
+            reference=learned.reference,
+        )
     model = nominal_model(scenario.robots[robot], scenario.dt)
     weight = float(spec.params.get("input_weight", scenario.controller.input_weights[0]))
     if spec.controller == "dmpc":

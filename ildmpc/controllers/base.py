@@ -77,16 +77,8 @@ class RobotController(ABC):
         self.spec = scenario.robots[robot]
         self.model = model
         self.neighbours = scenario.neighbours(robot)
-        # The coupling terms (ρ_i − target_j)² this controller weighs: its own, Σ_{j∈N_i}
-        # (ρ_i − ρ_j − ρ_ij^r)², and, for a cooperative controller, those its decisions
-        # cause in the costs of the robots that use its information, (ρ_j − ρ_i − ρ_ji^r)².
-        self.coupling: list[tuple[int, float]] = [
-            (j, float(scenario.rho_ref[robot, j])) for j in self.neighbours
-        ]
-        if self.cooperative:
-            self.coupling += [
-                (j, -float(scenario.rho_ref[j, robot])) for j in scenario.out_neighbours(robot)
-            ]
+        # The coupling terms (ρ_i − target_j)² this controller weighs (Scenario.coupling_terms).
+        self.coupling = scenario.coupling_terms(robot, self.cooperative)
         self.n_coupling = len(self.coupling)
         # The robots whose plans this controller needs: N_i, and out-neighbours if cooperative.
         self.listens_to = tuple(sorted({j for j, _ in self.coupling}))

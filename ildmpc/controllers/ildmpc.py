@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
 from ildmpc.controllers.condensed import DenseQP
+from ildmpc.feedforward import Reference
 from ildmpc.memory import StoredIteration
 from ildmpc.model import LinearModel, Prediction
 from ildmpc.plans import NeighbourPlan
@@ -62,6 +63,7 @@ class ILDMPCController(RobotController):
         *,
         safe_set: Sequence[StoredIteration],
         offsets: FloatArray,
+        reference: Reference | None = None,
     ) -> None:
         super().__init__(scenario, robot, model)
         if not safe_set:
@@ -72,8 +74,14 @@ class ILDMPCController(RobotController):
         self.epsilon = settings.input_regularisation
         self.penalty = settings.terminal_penalty
         self.step = settings.cooperation_step
-        # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1).
+        # What the iteration tracks: the whole-iteration reference (ildmpc.feedforward), or
+        # with none given the best stored iteration itself.
+        best = self.safe_set[0]
+        self.reference = reference or Reference(best.x, best.rho, best.u, 0.0, "none")
+        # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1);
+        # the first point is the reference's.
         points = np.stack([np.column_stack([s.x, s.rho]) for s in self.safe_set])
+        points[0] = np.column_stack([self.reference.x, self.reference.rho])
         self.best_point = points[0]
         self.spread = points - points[0]  # Y_l − Y_0, zero for l = 0
         self.terminal_costs = np.stack([s.cost_to_go for s in self.safe_set])
@@ -82,20 +90,20 @@ class ILDMPCController(RobotController):
         return self.offsets[k : k + n_h].ravel()
 
     def initial_plan(self) -> NeighbourPlan:
-        """Before its first plan, this robot is known to start out on the best iteration."""
-        best = self.safe_set[0]
-        return NeighbourPlan(0, best.rho[: self.scenario.horizon + 1].copy(), self.spec.rho_rate)
+        """Before its first plan, this robot is known to start out on its reference."""
+        rho = self.reference.rho[: self.scenario.horizon + 1].copy()
+        return NeighbourPlan(0, rho, self.spec.rho_rate)
 
     def candidate(self, k: int, n_h: int) -> FloatArray:
-        """Learning MPC's candidate: the last plan shifted, closed with the best stored
-        iteration's input, which carries the state from X*(k+N−1) to X*(k+N)."""
+        """Learning MPC's candidate: the last plan shifted, closed with the reference's
+        input, which carries the state from X_ref(k+N−1) to X_ref(k+N)."""
         out = np.empty((n_h, 2))
         self._candidate_into(out.ravel(), k, n_h)
         return out
 
     def _candidate_into(self, out: FloatArray, k: int, n_h: int) -> None:
         """`candidate(k, n_h)`, flat, written into `out` (the solve's hot path)."""
-        best_u = self.safe_set[0].u
+        best_u = self.reference.u
         last = self._last_plan
         if k == 0 or last is None:
             out[:] = best_u[k : k + n_h].ravel()

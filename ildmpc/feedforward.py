@@ -1,0 +1,148 @@
+"""Iteration-domain feedforward: the whole iteration re-planned once, between iterations.
+
+Before a learning iteration, robot i solves its share of the fleet's problem over the
+whole iteration (T samples), against its neighbours' trajectories in the best stored
+iteration:
+
+    min  Σ_{t=1}^{T} [‖X(t)‖² + Σ_c (ρ(t) − target_c(t))²] + ε ‖U‖²
+    s.t. X(t+1) = Â X(t) + B̂ U(t) + e(t),  ρ(t+1) = ρ(t) + C U(t) + D [v^r, ω^r]ᵀ,
+         X(0), ρ(0) the initial state,  |U| ≤ u_max
+
+with the identified model and the learned offsets e (which make the best iteration a
+solution of the model exactly), and the coupling terms c that robot i's path parameter
+moves in the fleet's cost: its own, target ρ_j* + ρ_ij^r for j ∈ N_i, and its
+out-neighbours', target ρ_j* − ρ_ji^r. It is the fleet's Φ as a function of robot i's
+inputs alone, the others held on the best iteration: one block of a block-coordinate
+descent on the centralised problem, whose optimum is Φ* when the model is exact.
+
+Its reference for the iteration is halfway from the best iteration to that proposal. Every
+coupling term involves two robots, so with steps w_i + w_j ≤ 1 convexity bounds the
+fleet's cost of the combined references by that of the best iteration; a proposal that is
+not cheaper than the best iteration (solver tolerance) is not taken. The receding-horizon
+controller then tracks the reference (its terminal point and closing input), and
+improves on it sample by sample.
+
+The problem is written in deviations from the best iteration (δU, δX, δρ), which keeps
+its numbers small (ρ can be in the tens), in sparse form (the states stay variables: over
+200 samples the condensed matrices are dense and badly scaled), and solved by Clarabel
+(interior point: accurate in a few dozen iterations, deterministic, a few milliseconds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ildmpc.memory import StoredIteration
+from ildmpc.model import LinearModel
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The trajectory a learning iteration tracks: inputs and the model's states along them."""
+
+    x: FloatArray  # (T+1, 3)
+    rho: FloatArray  # (T+1,)
+    u: FloatArray  # (T, 2)
+    gain: float  # the local cost's drop from the best iteration to the proposal (≥ 0)
+    status: str
+
+
+def rollout(
+    model: LinearModel, x0: FloatArray, rho0: float, u: FloatArray, offsets: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """States and path parameters along u with the model and its learned offsets."""
+    samples = len(u)
+    x = np.empty((samples + 1, 3))
+    x[0] = x0
+    for t in range(samples):
+        x[t + 1] = model.A @ x[t] + model.B @ u[t] + offsets[t]
+    rho = np.empty(samples + 1)
+    rho[0] = rho0
+    rho[1:] = rho0 + np.cumsum(u @ model.C + model.rho_rate)
+    return x, rho
+
+
+def local_cost(
+    x: FloatArray, rho: FloatArray, u: FloatArray, targets: FloatArray, epsilon: float
+) -> float:
+    """The whole-iteration objective above; targets has shape (n_c, T+1)."""
+    coupling = np.sum((rho[None, 1:] - targets[:, 1:]) ** 2)
+    return float(np.sum(x[1:] ** 2) + coupling + epsilon * np.sum(u**2))
+
+
+def whole_iteration_reference(
+    model: LinearModel,
+    best: StoredIteration,
+    offsets: FloatArray,
+    targets: FloatArray,
+    *,
+    u_max: float,
+    epsilon: float,
+    step: float,
+) -> Reference:
+    """The reference for the next iteration: `step` of the way from the best iteration to
+    the whole-iteration proposal. targets (n_c, T+1): Σ-terms' targets, one row per term."""
+    samples = len(best.u)
+    x_best, rho_best = rollout(model, best.x[0], float(best.rho[0]), best.u, offsets)
+    base = local_cost(x_best, rho_best, best.u, targets, epsilon)
+    if step == 0.0:
+        return Reference(x_best, rho_best, best.u.copy(), 0.0, "off")
+    n_u, n_x, n_r = 2 * samples, 3 * samples, samples
+    n_c = len(targets)
+    # Columns: δU(0 … T−1), δX(1 … T), δρ(1 … T).
+    p = sp.diags(
+        np.concatenate([np.full(n_u, 2.0 * epsilon), np.full(n_x, 2.0), np.full(n_r, 2.0 * n_c)]),
+        format="csc",
+    )
+    q = np.concatenate(
+        [
+            2.0 * epsilon * best.u.ravel(),
+            2.0 * x_best[1:].ravel(),
+            2.0 * (n_c * rho_best[1:] - targets[:, 1:].sum(axis=0)),
+        ]
+    )
+    # Dynamics, row block t: δX(t+1) − Â δX(t) − B̂ δU(t) = 0, δρ(t+1) − δρ(t) − C δU(t) = 0.
+    eye_t = sp.identity(samples, format="csc")
+    shift = sp.eye(samples, k=-1, format="csc")  # picks δX(t) for row t+1 (δX(0) = 0)
+    dyn_x = sp.hstack(
+        [
+            -sp.kron(eye_t, model.B),
+            sp.kron(eye_t, sp.identity(3)) - sp.kron(shift, model.A),
+            sp.csc_matrix((n_x, n_r)),
+        ]
+    )
+    dyn_r = sp.hstack([-sp.kron(eye_t, model.C[None, :]), sp.csc_matrix((n_r, n_x)), eye_t - shift])
+    box = sp.hstack([sp.identity(n_u), sp.csc_matrix((n_u, n_x + n_r))])
+    a = sp.vstack([dyn_x, dyn_r, box, -box], format="csc")
+    b = np.concatenate([np.zeros(n_x + n_r), u_max - best.u.ravel(), u_max + best.u.ravel()])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    solver = clarabel.DefaultSolver(
+        sp.triu(p, format="csc"),
+        q,
+        a,
+        b,
+        [clarabel.ZeroConeT(n_x + n_r), clarabel.NonnegativeConeT(2 * n_u)],
+        settings,
+    )
+    solution = solver.solve()
+    status = str(solution.status)
+    du = np.asarray(solution.x[:n_u]).reshape(samples, 2)
+    if not np.isfinite(du).all() or "Solved" not in status:
+        return Reference(x_best, rho_best, best.u.copy(), 0.0, status)
+    # The solver meets the bounds to its tolerance; the reference meets them exactly.
+    proposal = np.clip(best.u + du, -u_max, u_max)
+    x_prop, rho_prop = rollout(model, best.x[0], float(best.rho[0]), proposal, offsets)
+    gain = base - local_cost(x_prop, rho_prop, proposal, targets, epsilon)
+    if gain <= 0.0:
+        return Reference(x_best, rho_best, best.u.copy(), 0.0, status)
+    u = best.u + step * (proposal - best.u)
+    x, rho = rollout(model, best.x[0], float(best.rho[0]), u, offsets)
+    return Reference(x, rho, u, gain, status)
