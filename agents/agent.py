@@ -4,9 +4,10 @@ Robot i's agent subscribes to its own state, to the `control` key and to the pla
 its neighbours j ∈ N_i only (directly on `robot/<j>/plan`, or through the radio relay on
 `radio/<i>/from/<j>`). At each `control` start it rebuilds its controller with
 `make_controller` from the iteration's spec and its `RobotLearner`, which it fills from
-the orchestrator's `memory/<i>/<q>` queryable. Per sample k it waits for its state and
-its neighbours' sample-(k−1) plans (bounded: on timeout it uses the last plan it has,
-shifted), solves, and publishes its plan and its command. This is exactly the
+the orchestrator's `memory/<i>/<q>` queryable (for ILDMPC also with the path parameters of
+the robots its coupling terms involve, from `memory/<j>/<q>`). Per sample k it waits for
+its state and its neighbours' sample-(k−1) plans (bounded: on timeout it uses the last
+plan it has, shifted), solves, and publishes its plan and its command. This is exactly the
 information pattern of `ildmpc.simulate`, which a lockstep run therefore reproduces.
 
 When it starts — the first time or after a crash — it asks the orchestrator where the run
@@ -318,14 +319,19 @@ class Agent:
     # ------------------------------------------------------------------ memory
 
     def _load_memory(self, q: int) -> None:
-        """Every iteration before q that the learner does not have yet, from the queryable."""
+        """Every iteration before q that the learner does not have yet, from the queryable:
+        its own records, and its neighbours' path parameters (the whole-iteration plan's
+        coupling targets; neighbours only, docs/protocol.md §4.6)."""
         have = {s.q for s in self.learner.stored}
         for p in range(q):
             if p not in have:
-                self.learner.remember(self._fetch(p))
+                self.learner.remember(self._fetch(self.robot, p))
+        for j, p in self.learner.missing_neighbours(q):
+            self.learner.remember_neighbour(j, p, self._fetch(j, p).rho)
 
-    def _fetch(self, q: int) -> StoredIteration:
-        key = self.keys.memory(self.robot, q)
+    def _fetch(self, robot: int, q: int) -> StoredIteration:
+        """Robot `robot`'s record of iteration q (this agent's own, or a neighbour's)."""
+        key = self.keys.memory(robot, q)
         for attempt in range(3):
             for reply in self.session.get(key, timeout=self.memory_timeout, **_EVERY_REPLY):
                 if reply.ok is None:
@@ -334,13 +340,14 @@ class Agent:
                     )
                     continue
                 try:
-                    return decode_memory(
-                        reply.ok.payload.to_bytes(), q, self.limits, robot=self.robot
-                    )
+                    return decode_memory(reply.ok.payload.to_bytes(), q, self.limits, robot=robot)
                 except Rejected as exc:
                     self.rejections.add(key, exc)
-            log.warning("agent %d: no memory for iteration %d (try %d)", self.robot + 1, q, attempt)
-        raise AgentError(f"agent {self.robot + 1}: the orchestrator has no memory of iteration {q}")
+            log.warning("agent %d: no memory at %s (try %d)", self.robot + 1, key, attempt)
+        raise AgentError(
+            f"agent {self.robot + 1}: the orchestrator has no memory of robot {robot + 1} "
+            f"in iteration {q}"
+        )
 
     # ------------------------------------------------------------------ solving
 

@@ -10,7 +10,8 @@ process needs on this run's keys (deploy/README.md lists the rules):
   own liveliness token `alive/agent/<i>`, subscribes only to its own state (direct or over
   its radio links), to `control`, and to the plans of the robots it takes plans from
   (S_i = N_i ∪ out-neighbours: `robot/<j>/plan` or `radio/<i>/from/<j>`), queries only its
-  own `memory/<i>/*` and `join/<i>`, and watches only the orchestrator's liveliness;
+  own `memory/<i>/*`, that of the robots in S_i (`memory/<j>/*`, for ILDMPC's
+  whole-iteration plan) and `join/<i>`, and watches only the orchestrator's liveliness;
 - the plant publishes the states and the radio keys, subscribes to commands, plans and
   `control`;
 - `watch` subscribes to states, commands, `control` and liveliness, and publishes nothing;
@@ -139,10 +140,14 @@ def access_rules(keys: Keys, scenario: Scenario) -> dict[str, list[dict[str, Any
         sources = plan_sources(scenario, i)
         listen = [keys.state(i), keys.control, keys.radio_state(i), keys.tick(i)]
         listen += [keys.plan(j) for j in sources] + [keys.radio(i, j) for j in sources]
+        # Its own memory, and its neighbours' (their path parameters, for ILDMPC's
+        # whole-iteration plan): the robots its coupling terms involve, no others.
+        coupled = {j for j, _ in scenario.coupling_terms(i, True)} | {i}
+        memory = [f"{p}/memory/{j + 1}/*" for j in sorted(coupled)]
         rules[user] = [
             _rule(f"{user}-publish", _PUBLISH, "ingress", [keys.cmd(i), keys.plan(i)]),
             *_both(f"{user}-subscribe", _SUBSCRIBE_IN, _SUBSCRIBE_OUT, listen),
-            *_both(f"{user}-query", _QUERY_IN, _QUERY_OUT, [f"{p}/memory/{i + 1}/*", keys.join(i)]),
+            *_both(f"{user}-query", _QUERY_IN, _QUERY_OUT, [*memory, keys.join(i)]),
             _rule(f"{user}-token", _TOKEN, "ingress", [keys.alive("agent", i)]),
             *_both(f"{user}-liveliness", _WATCH_IN, _WATCH_OUT, [keys.alive("orchestrator")]),
         ]
