@@ -366,10 +366,13 @@ def test_the_access_control_lets_each_user_do_only_its_own_part(tmp_path: Path) 
                 r2.liveliness().declare_token(keys.alive("agent", 2)),
             ]
             assert seen() == {("watch", keys.alive("agent", 1))}
-            # Robot 2 reads its own memory only.
-            own = [r.ok for r in r2.get(keys.memory(1, 0), timeout=1.0) if r.ok is not None]
-            other = [r.ok for r in r2.get(keys.memory(2, 0), timeout=1.0) if r.ok is not None]
-            assert [s.payload.to_bytes() for s in own] == [b"memory"] and other == []
+
+            # Robot 2 reads its own memory and its neighbours' (robots 1 and 3), no other.
+            def memory_of(j: int) -> list[bytes]:
+                replies = r2.get(keys.memory(j, 0), timeout=1.0)
+                return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+            assert [memory_of(j) for j in range(5)] == [[b"memory"]] * 3 + [[], []]
             for token in tokens:
                 token.undeclare()
             for entity in entities:
