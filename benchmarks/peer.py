@@ -168,37 +168,27 @@ class _CvxpyController(ABC):
     ) -> None: ...
 
 
-def own_coupling(scenario: Scenario, robot: int) -> list[tuple[int, float]]:
-    """Σ_{j∈N_i} (ρ_i − ρ_j − ρ_ij^r)²: the paper's coupling terms of robot i."""
-    return [(j, float(scenario.rho_ref[robot, j])) for j in scenario.neighbours(robot)]
-
-
-def cooperative_coupling(scenario: Scenario, robot: int) -> list[tuple[int, float]]:
-    """Robot i's own terms and those its decisions cause in the costs of the robots that
-    use its information, (ρ_j − ρ_i − ρ_ji^r)² = (ρ_i − ρ_j + ρ_ji^r)² (README, design)."""
-    return own_coupling(scenario, robot) + [
-        (j, -float(scenario.rho_ref[j, robot])) for j in scenario.out_neighbours(robot)
-    ]
-
-
 class CvxpyILDMPC(_CvxpyController):
     """Robot `robot`'s ILDMPC decision: the QP, then the cooperative step (README, design):
-    from Learning MPC's candidate (the last plan shifted, closed with the best stored
-    iteration's input) move `cooperation_step` of the way to the QP's solution, and not at
+    from Learning MPC's candidate (the last plan shifted, closed with the reference's
+    input) move `cooperation_step` of the way to the QP's solution, and not at
     all if that solution costs more than the candidate."""
 
     def __init__(self, scenario: Scenario, robot: int, learner: RobotLearner, name: str) -> None:
         cooperative = bool(getattr(ILDMPCController, "cooperative", False))
-        coupling = (cooperative_coupling if cooperative else own_coupling)(scenario, robot)
+        coupling = scenario.coupling_terms(robot, cooperative)
         super().__init__(scenario, robot, name, coupling)
         self.step = float(scenario.controller.cooperation_step) if cooperative else 1.0
-        model, safe_set, offsets = learner.learn()
+        learned = learner.learn()
+        model, safe_set, reference = learned.model, learned.safe_set, learned.reference
         self.a, self.b = np.asarray(model.A), np.asarray(model.B)
         self.c, self.rate = np.asarray(model.C, dtype=float), float(model.rho_rate)
-        self.offsets = np.asarray(offsets, dtype=float)
-        self.best_u = np.asarray(safe_set[0].u, dtype=float)
-        # Terminal points [X; ρ] of the safe set, (L, T+1, 4), and their cost-to-go (L, T+1).
+        self.offsets = np.asarray(learned.offsets, dtype=float)
+        self.best_u = np.asarray(reference.u, dtype=float)
+        # Terminal points [X; ρ] of the safe set, (L, T+1, 4), the first the reference's
+        # (the iteration's whole-iteration plan), and their cost-to-go (L, T+1).
         self.points = np.stack([np.column_stack([s.x, s.rho]) for s in safe_set])
+        self.points[0] = np.column_stack([reference.x, reference.rho])
         self.costs = np.stack([s.cost_to_go for s in safe_set])
         self._last_plan: FloatArray | None = None
 
@@ -321,7 +311,7 @@ class CvxpyRMPC(_CvxpyController):
     """Robot `robot`'s RMPC min-max problem, nominal ρ dynamics, four vertex trajectories."""
 
     def __init__(self, scenario: Scenario, robot: int, name: str = "cvxpy-rmpc-clarabel") -> None:
-        super().__init__(scenario, robot, name, own_coupling(scenario, robot))
+        super().__init__(scenario, robot, name, scenario.coupling_terms(robot, False))
         spec = scenario.robots[robot]
         settings = scenario.controller
         self.vertices = vertex_matrices(spec, scenario.dt, settings.uncertainty_bound)

@@ -102,8 +102,8 @@ def build_workload(scenario_name: str, horizon: int, learning_iterations: int = 
     history = simulate(scenario, "ildmpc", learning_iterations)
     learners = [RobotLearner(scenario, i) for i in range(scenario.n)]
     for it in history.iterations:
-        for i, learner in enumerate(learners):
-            learner.remember(it.robot_memory(i))
+        for learner in learners:
+            learner.remember_iteration(it)
     q = len(history.iterations)
     spec = IterationSpec(q, LEARNING, "ildmpc")
     log: list[Problem] = []

@@ -11,6 +11,7 @@ more than one iteration, the few entries of P that couple inputs and weights).
 
 from __future__ import annotations
 
+import clarabel
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -72,6 +73,9 @@ class DenseQP:
             **{**OSQP_SETTINGS, "polishing": polish, **tolerances(tolerance)},
         )
         self._ext = self.solver._solver
+        # Kept for the rare problem ADMM does not finish (see `_interior_point`).
+        self._p = sp.triu(sp.csc_matrix(p), format="csc")
+        self._a = sp.csc_matrix(a, copy=True)
 
     def solve(
         self,
@@ -88,10 +92,43 @@ class DenseQP:
         self._ext.update_data_vec(q=q, l=lower, u=upper)
         if a_values is not None:
             self._ext.update_data_mat(P_x=None, P_i=None, A_x=a_values, A_i=a_index)
+            self._a.data[a_index] = a_values
         if start is not None:
             self._ext.warm_start(start, None)
         self._ext.solve()
         status = str(self._ext.info.status)
         if status.startswith(SOLVED):  # "solved inaccurate" is still a usable point
             return self._ext.solution.x, status
-        return np.full(self.n, np.nan), status
+        return self._interior_point(
+            q,
+            self.lower if lower is None else lower,
+            self.upper if upper is None else upper,
+            status,
+        )
+
+    def _interior_point(
+        self, q: FloatArray, lower: FloatArray, upper: FloatArray, admm_status: str
+    ) -> tuple[FloatArray, str]:
+        """The same problem by Clarabel, for the few that ADMM does not finish in its
+        iteration limit (a stiff terminal weight with tight bounds): an interior-point
+        method does not mind the conditioning, at about 1 ms a problem."""
+        infinity = osqp.constant("OSQP_INFTY")
+        equal = lower == upper
+        above = ~equal & (upper < infinity)
+        below = ~equal & (lower > -infinity)
+        a = self._a
+        rows = sp.vstack([a[equal], a[above], -a[below]], format="csc")
+        b = np.concatenate([upper[equal], upper[above], -lower[below]])
+        cones = [
+            clarabel.ZeroConeT(int(equal.sum())),
+            clarabel.NonnegativeConeT(int(above.sum() + below.sum())),
+        ]
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        solution = clarabel.DefaultSolver(self._p, q, rows, b, cones, settings).solve()
+        status = str(solution.status)
+        if status == "Solved":
+            return np.asarray(solution.x), SOLVED
+        if status == "AlmostSolved":
+            return np.asarray(solution.x), f"{SOLVED} inaccurate"
+        return np.full(self.n, np.nan), f"{admm_status}; clarabel {status}"
