@@ -97,7 +97,7 @@ class DenseQP:
             self._ext.warm_start(start, None)
         self._ext.solve()
         status = str(self._ext.info.status)
-        if status.startswith(SOLVED):  # "solved inaccurate" is still a usable point
+        if status == SOLVED:
             return self._ext.solution.x, status
         return self._interior_point(
             q,
@@ -109,9 +109,9 @@ class DenseQP:
     def _interior_point(
         self, q: FloatArray, lower: FloatArray, upper: FloatArray, admm_status: str
     ) -> tuple[FloatArray, str]:
-        """The same problem by Clarabel, for the few that ADMM does not finish in its
-        iteration limit (a stiff terminal weight with tight bounds): an interior-point
-        method does not mind the conditioning, at about 1 ms a problem."""
+        """The same problem by Clarabel, for the few that ADMM does not finish to its
+        tolerance within its iteration limit (a stiff terminal weight with tight bounds): an
+        interior-point method does not mind the conditioning, at about 1 ms a problem."""
         infinity = osqp.constant("OSQP_INFTY")
         equal = lower == upper
         above = ~equal & (upper < infinity)
