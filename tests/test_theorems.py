@@ -8,8 +8,11 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
+from ildmpc.feedforward import rollout
 from ildmpc.formation import GRAPHS, make_graph
+from ildmpc.learning import RobotLearner
 from ildmpc.memory import INITIAL, LEARNING
+from ildmpc.metrics import iteration_performance
 from ildmpc.scenario import PATH_KINDS, load_scenario, scenario_from_dict
 from ildmpc.simulate import RunResult, simulate
 
@@ -118,3 +121,45 @@ def test_theorem_2_on_generated_scenarios(seed: int) -> None:
     s = random_scenario(seed)
     assert_non_increasing(learning_sequence(simulate(s.nominal(), "ildmpc")), 1e-6)
     assert_non_increasing(learning_sequence(simulate(s, "ildmpc")), 1e-6)
+
+
+# The centralised optimum Φ* of algorithm.md §8 (computed there independently, a dense
+# formulation in a modelling language; `orchestrator bound` computes it from issue 13 on).
+CENTRALISED_OPTIMUM = {"lane-change": 14.470, "concentric-circles": 27.353, "line": 25.493}
+
+
+def test_ildmpc_ends_within_ten_percent_of_the_centralised_optimum(runs) -> None:
+    scenario, _, uncertain, _ = runs
+    final = uncertain.iterations[-1].phi
+    assert final >= CENTRALISED_OPTIMUM[scenario.name] * (1 - 1e-3)  # nothing beats Φ*
+    assert final <= 1.10 * CENTRALISED_OPTIMUM[scenario.name]
+
+
+@pytest.mark.parametrize("seed", [2, 8])
+def test_the_fleets_references_cost_no_more_than_the_best_iteration(seed: int) -> None:
+    """The whole-iteration plans, each robot halfway to its proposal against its
+    neighbours' best stored iteration: with an exact model their combination costs the
+    fleet no more than that iteration (convexity, README "Learning design"), and each
+    reference is what the model makes of its inputs."""
+    s = random_scenario(seed).nominal()
+    history = simulate(s, "ildmpc", 0)  # the two initial runs
+    best = min(history.iterations, key=lambda it: it.phi)
+    learners = [RobotLearner(s, i) for i in range(s.n)]
+    for learner in learners:
+        for it in history.iterations:
+            learner.remember_iteration(it)
+    learned = [learner.learn() for learner in learners]
+    assert all(item.reference.gain > 0 for item in learned)  # every robot moves
+    x = np.stack([item.reference.x for item in learned])
+    rho = np.stack([item.reference.rho for item in learned])
+    combined = float(iteration_performance(s, x, rho).sum())
+    assert combined <= best.phi * (1 + 1e-9)
+    assert combined < best.phi * (1 - 1e-3)  # and it is a real step, not the best again
+    for i, item in enumerate(learned):
+        ref = item.reference
+        assert np.abs(ref.u).max() <= s.u_max
+        x_model, rho_model = rollout(
+            item.model, s.robots[i].x0, s.robots[i].rho0, ref.u, item.offsets
+        )
+        np.testing.assert_allclose(ref.x, x_model, atol=1e-12)
+        np.testing.assert_allclose(ref.rho, rho_model, atol=1e-12)
