@@ -8,6 +8,7 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
+from ildmpc.bound import centralised_optimum
 from ildmpc.feedforward import rollout
 from ildmpc.formation import GRAPHS, make_graph
 from ildmpc.learning import RobotLearner
@@ -123,16 +124,12 @@ def test_theorem_2_on_generated_scenarios(seed: int) -> None:
     assert_non_increasing(learning_sequence(simulate(s, "ildmpc")), 1e-6)
 
 
-# The centralised optimum Φ* of algorithm.md §8 (computed there independently, a dense
-# formulation in a modelling language; `orchestrator bound` computes it from issue 13 on).
-CENTRALISED_OPTIMUM = {"lane-change": 14.470, "concentric-circles": 27.353, "line": 25.493}
-
-
 def test_ildmpc_ends_within_ten_percent_of_the_centralised_optimum(runs) -> None:
-    scenario, _, uncertain, _ = runs
-    final = uncertain.iterations[-1].phi
-    assert final >= CENTRALISED_OPTIMUM[scenario.name] * (1 - 1e-3)  # nothing beats Φ*
-    assert final <= 1.10 * CENTRALISED_OPTIMUM[scenario.name]
+    """Issue 13: ten learning iterations at the shipped horizon reach 1.10 Φ*, nominal or not."""
+    scenario, nominal, uncertain, _ = runs
+    for s, run in ((scenario, uncertain), (scenario.nominal(), nominal)):
+        optimum = centralised_optimum(s).phi
+        assert optimum <= run.iterations[-1].phi <= 1.10 * optimum
 
 
 @pytest.mark.parametrize("seed", [2, 8])
