@@ -250,6 +250,7 @@ class Agent:
                 "with --relay"
             )
         self.limits = Limits.of(self.scenario, delays)
+        self.learner.delay = self.delay
 
     def join(self, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next

@@ -86,9 +86,12 @@ def whole_iteration_reference(
     u_max: float,
     epsilon: float,
     step: float,
+    fixed: int = 0,
 ) -> Reference:
     """The reference for the next iteration: `step` of the way from the best iteration to
-    the whole-iteration proposal. targets (n_c, T+1): Σ-terms' targets, one row per term."""
+    the whole-iteration proposal. targets (n_c, T+1): Σ-terms' targets, one row per term.
+    The first `fixed` inputs are not the robot's to change (a command delay d: what the
+    plant applies before the iteration's first command arrives) and stay the best's."""
     samples = len(best.u)
     x_best, rho_best = rollout(model, best.x[0], float(best.rho[0]), best.u, offsets)
     base = local_cost(x_best, rho_best, best.u, targets, epsilon)
@@ -119,9 +122,11 @@ def whole_iteration_reference(
         ]
     )
     dyn_r = sp.hstack([-sp.kron(eye_t, model.C[None, :]), sp.csc_matrix((n_r, n_x)), eye_t - shift])
-    box = sp.hstack([sp.identity(n_u), sp.csc_matrix((n_u, n_x + n_r))])
-    a = sp.vstack([dyn_x, dyn_r, box, -box], format="csc")
-    b = np.concatenate([np.zeros(n_x + n_r), u_max - best.u.ravel(), u_max + best.u.ravel()])
+    box = sp.hstack([sp.identity(n_u), sp.csc_matrix((n_u, n_x + n_r))], format="csr")
+    n_fixed = 2 * min(fixed, samples)
+    a = sp.vstack([dyn_x, dyn_r, box[:n_fixed], box, -box], format="csc")
+    n_eq = n_x + n_r + n_fixed
+    b = np.concatenate([np.zeros(n_eq), u_max - best.u.ravel(), u_max + best.u.ravel()])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     solver = clarabel.DefaultSolver(
@@ -129,7 +134,7 @@ def whole_iteration_reference(
         q,
         a,
         b,
-        [clarabel.ZeroConeT(n_x + n_r), clarabel.NonnegativeConeT(2 * n_u)],
+        [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(2 * n_u)],
         settings,
     )
     solution = solver.solve()
@@ -139,6 +144,7 @@ def whole_iteration_reference(
         return Reference(x_best, rho_best, best.u.copy(), 0.0, status)
     # The solver meets the bounds to its tolerance; the reference meets them exactly.
     proposal = np.clip(best.u + du, -u_max, u_max)
+    proposal[:fixed] = best.u[:fixed]
     x_prop, rho_prop = rollout(model, best.x[0], float(best.rho[0]), proposal, offsets)
     gain = base - local_cost(x_prop, rho_prop, proposal, targets, epsilon)
     if gain <= 0.0:

@@ -113,6 +113,9 @@ class RobotLearner:
     last_identification: Identification | None = None
     # ρ_j^q of the robots whose path parameters enter its coupling terms, by (j, q).
     neighbour_rho: dict[tuple[int, int], FloatArray] = field(default_factory=dict)
+    # The command delay d it plans for (radio.decide): its first d inputs of an iteration
+    # are what the plant applies before its first command arrives, not its to change.
+    delay: int = 0
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -180,6 +183,7 @@ class RobotLearner:
             u_max=self.scenario.u_max,
             epsilon=settings.input_regularisation,
             step=step,
+            fixed=self.delay,
         )
         log.debug(
             "robot %d: λ̂ = %s (updated %s), safe set %s, reference gain %.3g (%s)",

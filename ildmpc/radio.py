@@ -630,6 +630,8 @@ def simulate_radio(
     learners = [RobotLearner(scenario, i) for i in range(n)]
     own = [OwnState(scenario, i) for i in range(n)]
     delays = planned_delays(radio, scenario)
+    for learner, d in zip(learners, delays, strict=True):
+        learner.delay = d
     result = RunResult(scenario, controller)
     schedule = Schedule(scenario, controller, iterations)
     start = time.perf_counter()
