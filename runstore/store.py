@@ -9,9 +9,26 @@ reader, such as `report` or an agent's memory query, never blocks the writer) wi
 Arrays are stored as raw little-endian float64 bytes beside their shape, so what comes
 back is bit for bit what went in (−0.0, subnormals, inf and NaN included).
 
-Tables (schema version 1, in `PRAGMA user_version`):
+The file is created whole (schema built under a temporary name, then renamed), so a
+`memory.sqlite` is either absent or a store: an empty (0-byte) one is refused, never
+written into. A writable open first checks the write-ahead log that a crashed writer left
+behind (`wal_problem`): SQLite would otherwise drop every frame after a damaged one, committed
+iterations included, without a word. `check()` is what `resume` runs before touching a
+run: SQLite's quick_check, every iteration's rows, every blob against its shape.
 
-- `meta(key, value)`: JSON values describing the run (scenario, controller, robots, …).
+A foreign process holding the write lock (a `sqlite3` shell, a backup tool) is waited for
+up to `busy_timeout` seconds (SQLite's busy handler, retried, with a warning), then the
+write fails with one line; so do a full disk and a read-only file (StoreError).
+
+Tables (schema version 2, in `PRAGMA user_version`; a version-1 file gains `sessions`):
+
+- `meta(key, value)`: JSON values describing the run (scenario, its full text and SHA-256,
+  controller, robots, the launch options, …).
+- `sessions(n, mode, started_at, record)`: one row per process that ran the run (the
+  launch, then each resume); `record` is JSON (run id, endpoint, start-up time, lockstep
+  sample times, the orchestrator's rejected messages, agent restarts, wall time, outcome),
+  rewritten in the transaction of every iteration the session stores, so that the summary
+  can be rebuilt from the store alone.
 - `iterations(q, kind, controller, robots, samples, phi, params, saved_at)`: one row per
   finished iteration; `phi` = Σ_i Φ_i for SQL readers (the exact values are per robot).
 - `trajectories(q, robot, x, rho, u, solve_ms, terminal_residual, cost_to_go, phi,
@@ -22,13 +39,18 @@ Tables (schema version 1, in `PRAGMA user_version`):
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import logging
 import math
+import os
 import sqlite3
+import struct
 import threading
 import time
-from collections.abc import Iterator
+import tomllib
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
@@ -39,12 +61,21 @@ import numpy as np
 from ildmpc.formation import scale_formation
 from ildmpc.memory import FloatArray, Iteration, RobotTrajectory, StoredIteration
 from ildmpc.radio import COUNTERS as RADIO_COUNTERS
-from ildmpc.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario_path
+from ildmpc.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    resolve_scenario_path,
+    scenario_from_dict,
+)
+from runstore.rundir import fsync_directory, os_problem
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 1: no sessions table
 FILENAME = "memory.sqlite"
+BUSY_TIMEOUT_S = 30.0  # how long a foreign write lock is waited for before a write fails
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (
@@ -83,6 +114,12 @@ CREATE TABLE IF NOT EXISTS trajectories (
     commands_lost           INTEGER NOT NULL DEFAULT 0,
     commands_late           INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (q, robot)
+);
+CREATE TABLE IF NOT EXISTS sessions (
+    n          INTEGER PRIMARY KEY,
+    mode       TEXT NOT NULL,
+    started_at REAL NOT NULL,
+    record     TEXT NOT NULL
 );
 """
 
@@ -135,53 +172,107 @@ class IterationStore:
     `IterationStore(path)` creates the file (and its directory) if needed;
     `IterationStore(path, readonly=True)` opens an existing one for reading only and fails
     with StoreError if there is none.
+
+    `session_state`, when set (by the process running the run, after `begin_session`),
+    is called inside the transaction of every stored iteration and its dict becomes the
+    session's record: what the summary says beyond the iterations is committed with them.
     """
 
-    def __init__(self, path: Path, *, readonly: bool = False) -> None:
+    def __init__(
+        self, path: Path, *, readonly: bool = False, busy_timeout: float = BUSY_TIMEOUT_S
+    ) -> None:
         self.path = Path(path)
         self.readonly = readonly
+        self.busy_timeout = busy_timeout
+        self.session: int | None = None
+        self.session_state: Callable[[], Mapping[str, Any]] | None = None
         self._lock = threading.RLock()
+        if self.path.is_file() and self.path.stat().st_size == 0:
+            raise StoreError(
+                f"{self.path}: an empty file (0 bytes), not an iteration memory; "
+                "nothing was written into it (move it away to start a run here)"
+            )
+        if readonly and not self.path.is_file():
+            raise StoreError(f"{self.path}: no iteration memory here")
+        if not readonly:
+            problem = wal_problem(self.path)
+            if problem is not None:
+                raise StoreError(problem)
         try:
             if readonly:
-                if not self.path.is_file():
-                    raise StoreError(f"{self.path}: no iteration memory here")
                 uri = f"{self.path.resolve().as_uri()}?mode=ro"
-                self._conn = sqlite3.connect(
-                    uri, uri=True, isolation_level=None, check_same_thread=False
-                )
+                self._conn = self._connect(uri, uri=True)
             else:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                self._conn = sqlite3.connect(
-                    self.path, isolation_level=None, check_same_thread=False
-                )
+                if not self.path.exists():
+                    _create(self.path)
+                self._conn = self._connect(self.path)
+        except OSError as exc:
+            raise StoreError(f"{self.path}: cannot create: {os_problem(exc)}") from None
         except sqlite3.Error as exc:
             raise StoreError(f"{self.path}: cannot open ({exc})") from None
         try:
             self._prepare()
+        except StoreError:
+            self._conn.close()
+            raise
         except sqlite3.DatabaseError as exc:
             self._conn.close()
             raise StoreError(f"{self.path}: not an iteration memory ({exc})") from None
+
+    def _connect(self, target: Path | str, *, uri: bool = False) -> sqlite3.Connection:
+        # The busy handler waits up to a second at a time; _retry waits out the rest.
+        return sqlite3.connect(
+            target,
+            uri=uri,
+            isolation_level=None,
+            check_same_thread=False,
+            timeout=min(1.0, self.busy_timeout),
+        )
 
     def _prepare(self) -> None:
         conn = self._conn
         conn.execute("PRAGMA foreign_keys = ON")
         version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version not in READABLE_VERSIONS:
+            raise StoreError(
+                f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}"
+                + (" (not created by this program)" if version == 0 else "")
+            )
         if self.readonly:
-            if version != SCHEMA_VERSION:
-                raise StoreError(
-                    f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}"
-                )
             return
-        if version not in (0, SCHEMA_VERSION):
-            raise StoreError(f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}")
-        conn.execute("PRAGMA journal_mode = WAL")
+        self._retry("open", lambda: conn.execute("PRAGMA journal_mode = WAL"))
         conn.execute("PRAGMA synchronous = FULL")
-        if version == 0:
+        if version < SCHEMA_VERSION:
             with self._transaction():
-                for statement in _SCHEMA.split(";"):
-                    if statement.strip():
-                        conn.execute(statement)
-                conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                _build_schema(conn)
+
+    def _retry(self, what: str, step: Callable[[], Any]) -> Any:
+        """`step()`, again while another process holds the lock (up to busy_timeout); any
+        SQLite failure becomes a one-line StoreError."""
+        deadline = time.monotonic() + self.busy_timeout
+        warned = False
+        while True:
+            try:
+                return step()
+            except sqlite3.OperationalError as exc:
+                busy = "locked" in str(exc) or "busy" in str(exc)
+                if busy and time.monotonic() < deadline:
+                    if not warned:
+                        log.warning(
+                            "%s: another process holds its lock; waiting up to %.0f s",
+                            self.path,
+                            self.busy_timeout,
+                        )
+                        warned = True
+                    continue
+                if busy:
+                    raise StoreError(
+                        f"{self.path}: cannot {what}: another process has held its lock for "
+                        f"{self.busy_timeout:g} s; nothing more was stored"
+                    ) from None
+                raise StoreError(f"{self.path}: cannot {what}: {exc}") from None
+            except sqlite3.DatabaseError as exc:
+                raise StoreError(f"{self.path}: cannot {what}: {exc}") from None
 
     # ------------------------------------------------------------------ life cycle
 
@@ -201,18 +292,22 @@ class IterationStore:
         self.close()
 
     @contextmanager
-    def _transaction(self) -> Iterator[sqlite3.Connection]:
-        """BEGIN IMMEDIATE … COMMIT, or ROLLBACK on any exception."""
+    def _transaction(self, what: str = "write") -> Iterator[sqlite3.Connection]:
+        """BEGIN IMMEDIATE … COMMIT, or ROLLBACK on any exception; SQLite's failures (a
+        foreign lock held too long, a full disk, a read-only file) as StoreError."""
         with self._lock:
             if self.readonly:
                 raise StoreError(f"{self.path}: opened read-only")
-            self._conn.execute("BEGIN IMMEDIATE")
+            self._retry(what, lambda: self._conn.execute("BEGIN IMMEDIATE"))
             try:
                 yield self._conn
-            except BaseException:
-                self._conn.execute("ROLLBACK")
+                self._retry(what, lambda: self._conn.execute("COMMIT"))
+            except BaseException as exc:
+                with contextlib.suppress(sqlite3.Error):
+                    self._conn.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.Error):
+                    raise StoreError(f"{self.path}: cannot {what}: {exc}") from None
                 raise
-            self._conn.execute("COMMIT")
 
     # ------------------------------------------------------------------ writing
 
@@ -231,7 +326,7 @@ class IterationStore:
                 f"{self.path}: iteration {it.q} has not been evaluated (call .evaluate first)"
             )
         phi = float(np.sum(it.phi_per_robot))
-        with self._transaction() as conn:
+        with self._transaction(f"store iteration {it.q}") as conn:
             try:
                 conn.execute(
                     "INSERT INTO iterations (q, kind, controller, robots, samples, phi, params,"
@@ -251,6 +346,8 @@ class IterationStore:
                 raise StoreError(f"{self.path}: iteration {it.q} is already stored") from None
             for i, robot in enumerate(it.robots):
                 self._insert_trajectory(conn, it, i, robot)
+            if self.session is not None and self.session_state is not None:
+                self._write_session(conn, dict(self.session_state()))
         log.debug("stored iteration %d (%d robots) in %s", it.q, n, self.path)
 
     def _insert_trajectory(
@@ -287,6 +384,107 @@ class IterationStore:
                 "ON CONFLICT(key) DO UPDATE SET value = excluded.value",
                 rows,
             )
+
+    # ------------------------------------------------------------------ sessions
+
+    def begin_session(self, mode: str, **record: Any) -> int:
+        """A new session (the launch, or a resume) of this run; returns its number."""
+        with self._transaction("record the session") as conn:
+            (last,) = conn.execute("SELECT MAX(n) FROM sessions").fetchone()
+            n = 0 if last is None else int(last) + 1
+            conn.execute(
+                "INSERT INTO sessions (n, mode, started_at, record) VALUES (?, ?, ?, ?)",
+                (n, mode, time.time(), _dumps(record)),
+            )
+        self.session = n
+        return n
+
+    def update_session(self, **fields: Any) -> None:
+        """Merge `fields` (and the current `session_state()`) into this session's record."""
+        if self.session is None:
+            raise StoreError(f"{self.path}: no session begun")
+        with self._transaction("record the session") as conn:
+            record = dict(self.session_state()) if self.session_state is not None else {}
+            self._write_session(conn, {**record, **fields})
+
+    def _write_session(self, conn: sqlite3.Connection, fields: Mapping[str, Any]) -> None:
+        (text,) = conn.execute(
+            "SELECT record FROM sessions WHERE n = ?", (self.session,)
+        ).fetchone()
+        record = {**json.loads(text), **fields}
+        conn.execute("UPDATE sessions SET record = ? WHERE n = ?", (_dumps(record), self.session))
+
+    def sessions(self) -> list[dict[str, Any]]:
+        """Every session's record, in order, with its `n`, `mode` and `started_at`."""
+        with self._lock:
+            if not self._has_table("sessions"):
+                return []  # a version-1 file
+            rows = self._conn.execute(
+                "SELECT n, mode, started_at, record FROM sessions ORDER BY n"
+            ).fetchall()
+        return [
+            {"n": n, "mode": mode, "started_at": at, **json.loads(record)}
+            for n, mode, at, record in rows
+        ]
+
+    def _has_table(self, name: str) -> bool:
+        row = self._conn.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (name,)
+        ).fetchone()
+        return row is not None
+
+    # ------------------------------------------------------------------ checking
+
+    def check(self) -> list[str]:
+        """What is damaged, one phrase each ([] when nothing): SQLite's quick_check, the
+        iterations' numbering, every iteration's rows, every blob against its shape."""
+        try:
+            with self._lock:
+                return self._check()
+        except sqlite3.DatabaseError as exc:
+            return [f"unreadable ({exc})"]
+
+    def _check(self) -> list[str]:
+        conn = self._conn
+        problems = [
+            f"quick_check: {message}"
+            for (message,) in conn.execute("PRAGMA quick_check").fetchall()
+            if message != "ok"
+        ]
+        if problems:
+            return problems
+        heads = conn.execute("SELECT q, robots, samples FROM iterations ORDER BY q").fetchall()
+        qs = [q for q, _, _ in heads]
+        if qs != list(range(len(qs))):
+            missing = sorted(set(range(max(qs, default=-1) + 1)) - set(qs))
+            problems.append(f"iterations {missing} are missing (stored: {qs})")
+        expected = {q: (n, t) for q, n, t in heads}
+        robots: dict[int, list[int]] = {}
+        columns = ", ".join(f"{name}, {name}_shape" for name in _ARRAYS)
+        for row in conn.execute(f"SELECT q, robot, {columns}, phi FROM trajectories"):
+            q, robot = row[0], row[1]
+            if q not in expected:
+                problems.append(
+                    f"a trajectory of robot {robot + 1} for iteration {q}, which is not stored"
+                )
+                continue
+            robots.setdefault(q, []).append(robot)
+            samples = expected[q][1]
+            for k, name in enumerate(_ARRAYS):
+                blob, shape = row[2 + 2 * k], row[3 + 2 * k]
+                problem = _blob_problem(blob, shape, _SHAPES[name](samples))
+                if problem is not None:
+                    problems.append(f"iteration {q}, robot {robot + 1}, {name}: {problem}")
+            phi = row[2 + 2 * len(_ARRAYS)]
+            if not isinstance(phi, bytes) or len(phi) != 8:
+                problems.append(f"iteration {q}, robot {robot + 1}, phi: not one float64")
+        for q, (n, _) in expected.items():
+            have = sorted(robots.get(q, []))
+            if have != list(range(n)):
+                lost = sorted(set(range(n)) - set(have))
+                what = f"robots {[r + 1 for r in lost]} missing" if lost else f"rows {have}"
+                problems.append(f"iteration {q}: trajectories of {what} (expected {n} robots)")
+        return problems
 
     # ------------------------------------------------------------------ reading
 
@@ -390,6 +588,140 @@ class IterationStore:
         return arrays, phi, counters
 
 
+# The shape of each stored array of an iteration of T samples.
+_SHAPES: dict[str, Callable[[int], tuple[int, ...]]] = {
+    "x": lambda t: (t + 1, 3),
+    "rho": lambda t: (t + 1,),
+    "u": lambda t: (t, 2),
+    "solve_ms": lambda t: (t,),
+    "terminal_residual": lambda t: (t,),
+    "cost_to_go": lambda t: (t + 1,),
+}
+
+
+def _blob_problem(blob: Any, shape: Any, expected: tuple[int, ...]) -> str | None:
+    if not isinstance(blob, bytes) or not isinstance(shape, str):
+        return "not an array"
+    try:
+        dims = tuple(int(d) for d in shape.split(",")) if shape else ()
+    except ValueError:
+        return f"shape {shape!r} is not a shape"
+    if dims != expected:
+        return f"shape {dims}, expected {expected}"
+    if len(blob) != 8 * math.prod(dims):
+        return f"{len(blob)} bytes for shape {dims} (expected {8 * math.prod(dims)})"
+    return None
+
+
+def _dumps(value: Any) -> str:
+    return json.dumps(value, default=_json_default)
+
+
+def _build_schema(conn: sqlite3.Connection) -> None:
+    for statement in _SCHEMA.split(";"):
+        if statement.strip():
+            conn.execute(statement)
+    conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+
+def _create(path: Path) -> None:
+    """A new store at `path`, created whole: built under a temporary name and renamed, so
+    that `path` never exists as an empty or half-made file (a crash, a full disk)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.new")
+    for leftover in (temporary, temporary.with_name(temporary.name + "-journal")):
+        with contextlib.suppress(FileNotFoundError):
+            leftover.unlink()
+    try:
+        conn = sqlite3.connect(temporary, isolation_level=None)
+        try:
+            conn.execute("PRAGMA journal_mode = DELETE")
+            conn.execute("BEGIN IMMEDIATE")
+            _build_schema(conn)
+            conn.execute("COMMIT")
+        finally:
+            conn.close()
+        with open(temporary, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(temporary, path)
+        fsync_directory(path.parent)
+    except (OSError, sqlite3.Error) as exc:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        if isinstance(exc, sqlite3.Error):
+            raise StoreError(f"{path}: cannot create: {exc}") from None
+        raise
+
+
+# --------------------------------------------------------------------------- the WAL
+
+_WAL_MAGIC = (0x377F0682, 0x377F0683)
+
+
+def _wal_checksum(data: bytes, big_endian: bool, s0: int, s1: int) -> tuple[int, int]:
+    """SQLite's WAL checksum of `data` (a multiple of 8 bytes), continuing from (s0, s1)."""
+    words = struct.unpack(f"{'>' if big_endian else '<'}{len(data) // 4}I", data)
+    mask = 0xFFFFFFFF
+    for i in range(0, len(words), 2):
+        s0 = (s0 + words[i] + s1) & mask
+        s1 = (s1 + words[i + 1] + s0) & mask
+    return s0, s1
+
+
+def wal_problem(db: Path) -> str | None:
+    """What is wrong with the write-ahead log beside `db`, or None (none, or sound).
+
+    A WAL outlives its writer only when the writer died. SQLite then replays its frames up
+    to the first one whose checksum fails and drops the rest without a word, committed
+    transactions (iterations) included. Detected here: a damaged header; a frame of the
+    current log whose checksum fails while a commit of the current log follows it; a log
+    that ends inside a frame (truncated). A log cut exactly at a frame boundary cannot be
+    told from a shorter one."""
+    wal = db.with_name(db.name + "-wal")
+    try:
+        data = wal.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"{wal}: cannot read: {os_problem(exc)}"
+    if not data:
+        return None
+    damaged = f"{wal}: damaged write-ahead log"
+    refuse = "; committed iterations would be lost, so the store was not opened"
+    if len(data) < 32:
+        return f"{wal}: truncated write-ahead log ({len(data)} bytes){refuse}"
+    magic, _, page_size, _, salt1, salt2, c0, c1 = struct.unpack(">8I", data[:32])
+    big = magic == _WAL_MAGIC[1]
+    if magic not in _WAL_MAGIC or _wal_checksum(data[:24], big, 0, 0) != (c0, c1):
+        return f"{damaged} (its header){refuse}"
+    frame = 24 + page_size
+    count, rest = divmod(len(data) - 32, frame)
+    s0, s1 = c0, c1
+    bad: int | None = None
+    for i in range(count):
+        at = 32 + i * frame
+        header = data[at : at + 24]
+        _, commit, f1, f2, k0, k1 = struct.unpack(">6I", header)
+        if (f1, f2) != (salt1, salt2):
+            continue  # a frame of an earlier log (the file is reused after a checkpoint)
+        if bad is not None:
+            if commit:
+                return f"{damaged} (frame {bad + 1} of {count}){refuse}"
+            continue
+        s0, s1 = _wal_checksum(header[:8], big, s0, s1)
+        s0, s1 = _wal_checksum(data[at + 24 : at + frame], big, s0, s1)
+        if (s0, s1) != (k0, k1):
+            bad = i  # fine if only an unfinished transaction follows
+    if rest:
+        tail = data[32 + count * frame :]
+        if len(tail) < 16 or struct.unpack(">2I", tail[8:16]) == (salt1, salt2):
+            return (
+                f"{wal}: truncated write-ahead log (it ends {rest} bytes into frame "
+                f"{count + 1}){refuse}"
+            )
+    return None
+
+
 def open_run_store(run_dir: Path, *, readonly: bool = False) -> IterationStore:
     """The store of a run directory (`run_dir/memory.sqlite`)."""
     return IterationStore(Path(run_dir) / FILENAME, readonly=readonly)
@@ -408,15 +740,24 @@ def scenario_meta(
 ) -> dict[str, Any]:
     """The meta keys from which `scenario_from_meta` rebuilds a run's scenario.
 
-    `scenario_source` is the scenario file's absolute path, `scenario_arg` what the user
-    gave (a built-in name still resolves when the run directory moves to another machine),
-    `robots` the formation's size (scale_formation when it differs from the file's) and
-    `nominal` whether uncertainty and disturbance were switched off.
+    `scenario_text` is the scenario file's full text and `scenario_sha256` its hash: the
+    run's own copy, which `resume` compares the file with and `report` reads. Beside it,
+    `scenario_source` is the file's absolute path, `scenario_arg` what the user gave (a
+    built-in name), `robots` the formation's size (scale_formation when it differs from
+    the file's) and `nominal` whether uncertainty and disturbance were switched off.
     """
     source = resolve_scenario_path(name_or_file)
+    try:
+        raw = source.read_bytes()
+        text = raw.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        problem = os_problem(exc) if isinstance(exc, OSError) else "not UTF-8 text"
+        raise ScenarioError(str(source), "file", problem) from None
     return {
         "scenario_source": str(source.resolve()),
         "scenario_arg": name_or_file,
+        "scenario_text": text,
+        "scenario_sha256": hashlib.sha256(raw).hexdigest(),
         "robots": int(robots),
         "nominal": bool(nominal),
         "graph": graph,
@@ -424,22 +765,50 @@ def scenario_meta(
     }
 
 
+def scenario_change(stored_text: str, current_text: str) -> str | None:
+    """The first field (dotted TOML key) whose value differs between a run's stored
+    scenario text and a file's, or None when they say the same (comments and layout
+    aside). A file that is not TOML any more is a change of its own."""
+    try:
+        current = tomllib.loads(current_text)
+    except tomllib.TOMLDecodeError as exc:
+        return f"the whole file (it is not TOML any more: {exc})"
+    return _first_difference(tomllib.loads(stored_text), current, "")
+
+
+def _first_difference(old: Any, new: Any, prefix: str) -> str | None:
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            name = f"{prefix}.{key}" if prefix else key
+            if key not in old or key not in new:
+                return name
+            found = _first_difference(old[key], new[key], name)
+            if found is not None:
+                return found
+        return None
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for k, (a, b) in enumerate(zip(old, new, strict=True)):
+            found = _first_difference(a, b, f"{prefix}[{k}]")
+            if found is not None:
+                return found
+        return None
+    return None if old == new else (prefix or "the whole file")
+
+
 def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario:
-    """The scenario a run used, rebuilt from its store's metadata (see `scenario_meta`)."""
-    candidates = [meta.get("scenario_source"), meta.get("scenario_arg")]
-    candidates = [c for c in candidates if isinstance(c, str) and c]
-    if not candidates:
-        raise StoreError(f"{where}: scenario_source: missing (cannot rebuild the scenario)")
-    errors: list[ScenarioError] = []
-    for candidate in candidates:
+    """The scenario a run used, rebuilt from its store's metadata (see `scenario_meta`):
+    from the stored text when there is one, else from the file it names."""
+    text = meta.get("scenario_text")
+    if isinstance(text, str):
+        source = f"{where}: scenario_text"
         try:
-            scenario = load_scenario(candidate)
+            scenario = scenario_from_dict(tomllib.loads(text), source=source)
+        except tomllib.TOMLDecodeError as exc:
+            raise StoreError(f"{source}: not TOML: {exc}") from None
         except ScenarioError as exc:
-            errors.append(exc)
-            continue
-        break
+            raise StoreError(str(exc)) from None
     else:
-        raise StoreError(f"{where}: scenario_source: {errors[0]}")
+        scenario = _scenario_from_file(meta, where)
     robots = meta.get("robots", scenario.n)
     if isinstance(robots, bool) or not isinstance(robots, int):
         raise StoreError(f"{where}: robots: must be a whole number, got {robots!r}")
@@ -450,3 +819,18 @@ def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario
     if meta.get("nominal"):
         scenario = scenario.nominal()
     return scenario
+
+
+def _scenario_from_file(meta: dict[str, Any], where: str) -> Scenario:
+    """A run of before `scenario_text`: its scenario file, by path or built-in name."""
+    candidates = [meta.get("scenario_source"), meta.get("scenario_arg")]
+    candidates = [c for c in candidates if isinstance(c, str) and c]
+    if not candidates:
+        raise StoreError(f"{where}: scenario_source: missing (cannot rebuild the scenario)")
+    errors: list[ScenarioError] = []
+    for candidate in candidates:
+        try:
+            return load_scenario(candidate)
+        except ScenarioError as exc:
+            errors.append(exc)
+    raise StoreError(f"{where}: scenario_source: {errors[0]}")

@@ -17,7 +17,7 @@ import pytest
 
 from ildmpc.memory import INITIAL, LEARNING, Iteration, RobotTrajectory
 from ildmpc.scenario import load_scenario
-from runstore.store import IterationStore, StoreError, pack, unpack
+from runstore.store import SCHEMA_VERSION, IterationStore, StoreError, pack, unpack
 
 SAMPLES = 12
 ROBOTS = 3
@@ -185,7 +185,7 @@ def test_wal_and_schema(tmp_path: Path) -> None:
     conn = sqlite3.connect(path)
     try:
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-        assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         assert conn.execute("SELECT COUNT(*) FROM trajectories").fetchone()[0] == ROBOTS
         row = conn.execute("SELECT kind, controller, robots, samples, params FROM iterations")
         assert row.fetchone() == (
