@@ -1,8 +1,8 @@
 """`python -m orchestrator COMMAND …`: the command line of the whole system.
 
 Each command lives in its own module with `add_parser(subparsers)` and `run(args) -> int`;
-this file only wires them together, configures logging once, and turns bad input into one
-line on stderr with exit status 2.
+this file only wires them together, configures logging once, and turns bad input and
+storage faults into one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from rich.logging import RichHandler
 
 from fleetlink.options import BadInput
 from ildmpc.scenario import ScenarioError
+from runstore.rundir import RunDirError
+from runstore.store import StoreError
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 log = logging.getLogger("orchestrator")
@@ -84,7 +86,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logging(args.verbose)
     try:
         return int(args.run(args))
-    except (ScenarioError, BadInput) as exc:
+    # Storage faults too (a busy, read-only or full run directory, a damaged store): the
+    # user must act on them, and what was stored stays stored.
+    except (ScenarioError, BadInput, StoreError, RunDirError) as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -4,17 +4,19 @@ Zenoh, with the orchestrator as their router (orchestrator/fleet.py does the wor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import re
 import secrets
+import shutil
 import signal
+import time
 import tomllib
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rich.console import Console
 
 from fleetlink.options import (
@@ -38,9 +40,8 @@ from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
 from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario
-from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
+from orchestrator.simulate import add_report_option, finish, phi_table
 from orchestrator.supervision import (
     add_supervision_options,
     apply_supervision,
@@ -48,7 +49,9 @@ from orchestrator.supervision import (
     restart_summary,
     secure_deployment,
 )
-from runstore.store import IterationStore, StoreError, scenario_meta
+from runstore.rundir import RunLock, write_json
+from runstore.store import FILENAME, IterationStore, scenario_meta
+from runstore.summary import launch_summary
 
 _ENDPOINT = re.compile(r"tcp/[^\s:/]+:\d{1,5}|tls/[^\s:/]+:\d{1,5}|tcp/\[[0-9a-fA-F:]+\]:\d{1,5}")
 
@@ -216,17 +219,34 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     )
 
 
-def percentile(values: list[float], p: float) -> float:
-    return float(np.percentile(values, p)) if values else float("nan")
+def prepare(args: argparse.Namespace) -> tuple[FleetConfig, RadioConfig | None]:
+    """The run's configuration and radio from the options; bad input raises BadInput
+    before any file is written."""
+    config = config_from_args(args)
+    radio = radio_from_args(args, config.scenario)
+    apply_supervision(args, config)
+    return config, radio
 
 
 def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    config, radio = prepare(args)
+    out = args.out or default_out("launch", config.scenario)
+    with RunLock(out, "launch"):  # before anything of the run is written
+        return run_in(args, config, radio, out)
+
+
+def _without_source_paths(text: str) -> str:
+    """Zenoh's error text without the Rust source locations it carries ("at /…/x.rs:61.")."""
+    return re.sub(r"\s*\bat /\S+\.rs:\d+\.?", "", text).strip()
+
+
+def run_in(
+    args: argparse.Namespace, config: FleetConfig, radio: RadioConfig | None, out: Path
+) -> int:
+    """The run in `out`, whose RunLock the caller holds (`run`, or `resume` with
+    `args.resume` set: then the store's run continues and its metadata stays as stored)."""
     scenario = config.scenario
-    radio = radio_from_args(args, scenario)
-    apply_supervision(args, config)
     resuming = bool(getattr(args, "resume", False))  # orchestrator/resume.py
-    out = args.out or default_out("launch", scenario)
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
@@ -255,42 +275,53 @@ def run(args: argparse.Namespace) -> int:
         else:
             console.print(f"  iteration {it.q} ({it.kind}, {it.controller}): Φ = {it.phi:.6f}")
 
-    try:
-        store = IterationStore(out / "memory.sqlite")
-    except StoreError as exc:
-        raise BadInput(str(exc)) from None
-    with store:
-        previous = store.iterations() if resuming else []
-        if len(store) and not resuming:
+    path = out / FILENAME
+    new_store = not path.exists()
+    written: list[Path] = [path] if new_store else []  # what a refused launch takes back
+    with IterationStore(path) as store:
+        if not resuming and (len(store) or store.meta()):
             raise BadInput(
-                f"{store.path}: already holds {len(store)} iterations of another run; "
-                "choose another --out"
+                f"{store.path}: already holds {len(store)} iterations of another run; resume "
+                f"it (python -m orchestrator resume {out}) or choose another --out"
             )
-        store.set_meta(
-            **scenario_meta(
-                args.scenario,
-                robots=scenario.n,
-                nominal=args.nominal,
-                graph=args.graph,
-                graph_seed=args.graph_seed,
-            ),
-            samples=scenario.samples,
-            controller=config.controller,
-            iterations=config.iterations,
-            mode="launch",
-            run_id=config.run_id,
-            seed=None if radio is None else radio.seed,
-            impairments=None if radio is None else radio.as_dict(),
-            **({} if resuming else {"launch_options": launch_options(args)}),
-        )
+        if radio is not None:
+            config.relay = True
+            config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
+        if not resuming:
+            store.set_meta(
+                scenario=scenario.name,
+                **scenario_meta(
+                    args.scenario,
+                    robots=scenario.n,
+                    nominal=args.nominal,
+                    graph=args.graph,
+                    graph_seed=args.graph_seed,
+                ),
+                samples=scenario.samples,
+                controller=config.controller,
+                iterations=config.iterations,
+                mode="launch",
+                run_id=config.run_id,
+                seed=None if radio is None else radio.seed,
+                impairments=None if radio is None else radio.as_dict(),
+                command_delays=list(config.command_delays) or None,
+                launch_options=launch_options(args),
+            )
+        previous = store.iterations() if resuming else []
         secure = secure_deployment(args, config, out)
         if secure is not None:
+            written.append(secure.directory)
             console.print(f"secure: credentials and access control in {secure.directory}")
         if radio is not None:  # what the plant's radio reads, and a record
-            config.relay, config.radio = True, out / "radio.json"
-            config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
-            config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
+            config.radio = write_json(out / "radio.json", {"radio": radio.as_dict()})
+            written.append(config.radio)
         fleet = Fleet(config, store)
+        started = time.perf_counter()
+        store.begin_session("resume" if resuming else "launch", run_id=config.run_id)
+        store.session_state = lambda: {
+            **_session_state(fleet),
+            "wall_s": time.perf_counter() - started,
+        }
         try:
             try:
                 result = fleet.run(
@@ -305,44 +336,24 @@ def run(args: argparse.Namespace) -> int:
                 if subscription is not None:
                     subscription.close()
         except ListenError as exc:
-            raise BadInput(f"--listen: {exc}") from None
+            problem = _without_source_paths(str(exc))
+            if new_store:  # nothing ran: leave the directory as it was found
+                store.close()
+                _remove(written)
+            else:
+                store.update_session(outcome=f"refused: {problem}")
+            raise BadInput(f"--listen: {problem}") from None
         except FleetFailure as exc:
+            store.update_session(outcome=f"failed: {exc}")
             errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
         except Terminated:
+            store.update_session(outcome="terminated (SIGTERM)")
             errors.print("launch: terminated (SIGTERM); every process stopped")
             return 128 + signal.SIGTERM
-    summary = run_summary(
-        scenario=scenario.name,
-        controller=config.controller,
-        robots=scenario.n,
-        mode="launch",
-        iterations=result.iterations,
-        converged=result.converged,
-        wall_s=result.wall_s,
-        run_id=config.run_id,
-        endpoint=fleet.endpoint,
-        samples=scenario.samples,
-        startup_s=fleet.startup_s,
-        sample_ms_p50=percentile(fleet.sample_ms, 50),
-        sample_ms_p99=percentile(fleet.sample_ms, 99),
-        messages_rejected={
-            "orchestrator": fleet.rejections.total,
-            "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
-        },
-        radio=None if radio is None else radio.as_dict(),
-        command_delays=list(config.command_delays) or None,
-        restarts=restart_summary(fleet),
-        messages_lost=int(sum(r.messages_lost for it in result.iterations for r in it.robots)),
-        degradation={
-            name: int(sum(getattr(r, name) for it in result.iterations for r in it.robots))
-            for name in DEGRADATION
-        },
-    )
-    for entry, it in zip(summary["iterations"], result.iterations, strict=True):
-        entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
-        entry["restarts"] = fleet.restarts_in(it.q)
-    path = write_summary(out, summary)
+        store.update_session(outcome="done", wall_s=result.wall_s)
+        summary = launch_summary(store, converged=result.converged)
+    path = write_json(out / "summary.json", summary)
     console.print(phi_table(result.iterations, f"{scenario.name}: {config.controller} (launch)"))
     console.print(
         f"wall time {result.wall_s:.2f} s; lockstep sample p50 "
@@ -352,3 +363,31 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"summary: {path}")
     finish(console, out, make_report=args.report)
     return EXIT_OK
+
+
+def _session_state(fleet: Fleet) -> dict[str, Any]:
+    """What this session's orchestrator saw besides the iterations (runstore/summary.py)."""
+    return {
+        "run_id": fleet.config.run_id,
+        "endpoint": fleet.endpoint,
+        "startup_s": fleet.startup_s,
+        "sample_ms": list(fleet.sample_ms),
+        "messages_rejected": fleet.rejections.total,
+        "restarts": restart_summary(fleet),
+    }
+
+
+def _remove(paths: list[Path]) -> None:
+    """Take back what a refused launch wrote (the store with its WAL files, radio.json, the
+    secure directory); the run directory and its lock file stay."""
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+            continue
+        for leftover in (
+            path,
+            path.with_name(path.name + "-wal"),
+            path.with_name(path.name + "-shm"),
+        ):
+            with contextlib.suppress(FileNotFoundError):
+                leftover.unlink()

@@ -9,13 +9,24 @@ through the queryable, and continues the schedule at the first unfinished iterat
 finished iterations' rows are never written again; the summary at the end covers every
 iteration. An iteration that was under way when the orchestrator died is run again from its
 start (nothing of it was stored).
+
+Before anything runs, under the run directory's lock (runstore/rundir.py, held until the
+resumed run ends; a second `resume` or `launch` is refused): the store is checked
+(`IterationStore.check`: quick_check, rows against iterations, blob shapes; a 0-byte file
+and a damaged WAL are refused when it opens) and any damage is one line, exit 2, with
+nothing changed. The scenario is what the launch recorded (its full text and SHA-256 in
+the store's meta): a scenario file that says something else is refused in one line naming
+the first field that changed, unless `--stored-scenario` asks for the recorded one. A run
+whose store holds every iteration of its schedule is complete — decided from the store
+alone — and its summary.json is rewritten from the store when it is missing, damaged or
+out of date (runstore/summary.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +34,16 @@ from rich.console import Console
 
 from fleetlink.options import BadInput
 from ildmpc.iteration import Schedule
+from ildmpc.scenario import ScenarioError, resolve_scenario_path
 from orchestrator.cli import EXIT_OK
-from runstore.store import FILENAME, IterationStore, StoreError
+from runstore.rundir import RunLock, strict_json, write_atomic, write_json
+from runstore.store import FILENAME, IterationStore, scenario_change
+from runstore.summary import launch_summary
 
 # Options whose stored value is a path, and those that are lists of tuples.
 _PATHS = ("zenoh_config", "key_file", "radio")
 _FAULTS = ("kill", "hang")
+STORED_SCENARIO = "scenario.toml"  # where --stored-scenario puts the store's copy
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +61,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-id", default=None, help="the resumed fleet's run id (default: a new one)")
     p.add_argument("--no-dashboard", action="store_true", help="no live dashboard")
     p.add_argument("--report", action="store_true", help="make the report at the end")
+    p.add_argument(
+        "--stored-scenario",
+        action="store_true",
+        help="run the scenario the launch recorded in its store (copied to "
+        f"DIR/{STORED_SCENARIO}), even if the scenario file has changed or gone since",
+    )
     p.set_defaults(run=run)
 
 
@@ -73,18 +94,24 @@ def launch_args(options: dict[str, Any], where: str) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
+    path = args.dir / FILENAME
+    if not path.is_file():  # checked before the lock, which would create files here
+        raise BadInput(f"{args.dir}: no run here (no {FILENAME})")
+    with RunLock(args.dir, "resume"):  # for the whole resumed run
+        return _resume(args, path)
+
+
+def _resume(args: argparse.Namespace, path: Path) -> int:
     from orchestrator import launch
 
     started = time.perf_counter()
-    path = args.dir / FILENAME
-    if not path.is_file():
-        raise BadInput(f"{args.dir}: no run here (no {FILENAME})")
-    try:
-        with IterationStore(path) as store:
-            meta = store.meta()
-            finished = store.finished()
-    except StoreError as exc:
-        raise BadInput(str(exc)) from None
+    with IterationStore(path) as store:  # refuses a 0-byte file and a damaged WAL
+        problems = store.check()
+        if problems:
+            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+            raise BadInput(f"{path}: damaged: {problems[0]}{more}; nothing was changed")
+        meta = store.meta()
+        finished = store.finished()
     if meta.get("mode") != "launch":
         raise BadInput(f"{path}: meta: mode: {meta.get('mode')!r} is not a launch")
     options = meta.get("launch_options")
@@ -98,30 +125,75 @@ def run(args: argparse.Namespace) -> int:
     largs.report = args.report
     largs.verbose = args.verbose
     largs.resume = True
+    largs.scenario = _recorded_scenario(largs.scenario, meta, args, path)
     console = Console(soft_wrap=True, highlight=False)
-    config = launch.config_from_args(largs)  # bad stored options are bad input here
-    with IterationStore(path, readonly=True) as store:
-        done = store.iterations()
+    config, radio = launch.prepare(largs)  # bad stored options are bad input here
     schedule = Schedule(config.scenario, config.controller, config.iterations)
-    if schedule.next(done) is None and (args.dir / "summary.json").is_file():
-        console.print(
-            f"resume: {args.dir} is complete ({len(done)} iterations); nothing to do "
-            f"(summary: {args.dir / 'summary.json'})"
-        )
-        return EXIT_OK
+    with IterationStore(path) as store:
+        done = store.iterations()
+        if schedule.next(done) is None:  # complete: the store alone says so
+            summary = launch_summary(store, converged=schedule.converged(done))
+            _complete(console, args.dir, len(done), summary)
+            return EXIT_OK
     console.print(
         f"resuming {args.dir}: {len(finished)} iterations finished "
         f"({', '.join(map(str, finished)) or 'none'}); the run continues at iteration "
         f"{len(finished)}"
     )
-    with IterationStore(path) as store:
-        resumes = meta.get("resumes") if isinstance(meta.get("resumes"), list) else []
-        store.set_meta(
-            resumes=[
-                *resumes,
-                {"at": datetime.now().isoformat(timespec="seconds"), "from": len(finished)},
-            ]
-        )
-    status = launch.run(largs)
+    status = launch.run_in(largs, config, radio, args.dir)
     console.print(f"resume: {time.perf_counter() - started:.2f} s in all")
     return status
+
+
+def _recorded_scenario(
+    given: str, meta: dict[str, Any], args: argparse.Namespace, path: Path
+) -> str:
+    """The scenario to resume with: the launch's file when it still says what the store
+    recorded, the stored copy with --stored-scenario; a file that changed is refused."""
+    text = meta.get("scenario_text")
+    if args.stored_scenario:
+        if not isinstance(text, str):
+            raise BadInput(
+                f"{path}: meta: scenario_text: missing (a launch from before the scenario was "
+                "stored): leave out --stored-scenario"
+            )
+        return str(write_atomic(args.dir / STORED_SCENARIO, text))
+    if not isinstance(text, str):
+        return given  # a launch from before the scenario was stored: nothing to compare
+    try:
+        source = resolve_scenario_path(given)
+        current = source.read_text(encoding="utf-8")
+    except (ScenarioError, OSError, UnicodeDecodeError) as exc:
+        raise BadInput(
+            f"{given}: cannot read the run's scenario file ({exc}); resume with "
+            "--stored-scenario to run the copy in the store"
+        ) from None
+    if current != text:
+        changed = scenario_change(text, current)
+        if changed is not None:
+            raise BadInput(
+                f"{source}: {changed}: changed since the run was launched; restore the file, "
+                "or resume with --stored-scenario to run the scenario the run recorded"
+            )
+    return given
+
+
+def _complete(console: Console, directory: Path, count: int, summary: dict[str, Any]) -> None:
+    """A complete run: its summary.json is the store's, rewritten if it is not."""
+    target = directory / "summary.json"
+    try:
+        existing = json.loads(target.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        existing = None
+    if existing == json.loads(strict_json(summary)):
+        console.print(
+            f"resume: {directory} is complete ({count} iterations); nothing to do "
+            f"(summary: {target})"
+        )
+        return
+    write_json(target, summary)
+    console.print(
+        f"resume: {directory} is complete ({count} iterations); its summary.json was "
+        f"{'missing' if not target.exists() or existing is None else 'out of date'}: "
+        f"rewritten from the store ({target})"
+    )

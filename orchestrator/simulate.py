@@ -7,7 +7,6 @@ stored as it finishes), and prints the command that makes the run's report.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ from ildmpc.memory import Iteration
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult, simulate
 from ildmpc.summary import iteration_summary, run_summary
+from runstore.rundir import RunLock, write_json
 from runstore.store import FILENAME, IterationStore, scenario_meta
 
 
@@ -111,10 +111,9 @@ def phi_table(iterations: list[Iteration], title: str) -> Table:
 
 
 def write_summary(out: Path, summary: dict) -> Path:
+    """`out/summary.json`, written atomically as strict JSON (runstore.rundir)."""
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "summary.json"
-    path.write_text(json.dumps(summary, indent=2) + "\n")
-    return path
+    return write_json(out / "summary.json", summary)
 
 
 def summarise(result: RunResult, mode: str) -> dict:
@@ -134,11 +133,11 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     out = args.out or default_out("simulate", scenario)
     meta = run_meta(args, scenario, controller=args.controller, mode="simulate")
-    with open_memory(out, meta) as store:
+    with RunLock(out, "simulate"), open_memory(out, meta) as store:
         result = simulate(
             scenario, args.controller, args.iterations, on_iteration=store.save_iteration
         )
-    path = write_summary(out, summarise(result, "simulate"))
+        path = write_summary(out, summarise(result, "simulate"))
     console.print(phi_table(result.iterations, f"{scenario.name}: {args.controller}"))
     console.print(f"wall time {result.wall_s:.2f} s; converged: {result.converged}")
     console.print(f"summary: {path}", soft_wrap=True)

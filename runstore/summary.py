@@ -1,0 +1,76 @@
+"""A networked run's `summary.json`, built from its store alone.
+
+Everything the summary says is in the store: the iterations (Φ, solve times, every
+counter) and, per session (the launch, then each resume), what its orchestrator saw
+besides — agent restarts, its own rejected messages, the lockstep sample times, its
+run id, endpoint, start-up and wall time — committed with each iteration it stored
+(`IterationStore.session_state`). So the summary of a run that was killed and resumed
+says what an uninterrupted run's says (restarts of iterations finished before the kill
+included), and a summary lost to a full disk is rebuilt by `resume`, the same.
+
+Across sessions: `restarts` are every session's, in order; `messages_rejected.orchestrator`
+their sum; `sample_ms_p50/p99` over every session's samples; `wall_s` the sum of the
+sessions' wall times (a session killed before it ended records none); `run_id`,
+`endpoint` and `startup_s` are the last session's.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ildmpc.summary import DEGRADATION, run_summary
+from runstore.store import IterationStore, StoreError
+
+
+def percentile(values: list[float], p: float) -> float:
+    """The p-th percentile, NaN (null in the summary) when there are no values."""
+    return float(np.percentile(values, p)) if values else float("nan")
+
+
+def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
+    """The summary of the launch whose store this is (see the module's docstring)."""
+    meta = store.meta()
+    iterations = store.iterations()
+    sessions = store.sessions()
+    missing = [key for key in ("controller", "robots", "samples") if key not in meta]
+    if missing:
+        raise StoreError(f"{store.path}: meta: {missing[0]}: missing (not a launch's store)")
+    restarts = [r for s in sessions for r in s.get("restarts", [])]
+    sample_ms = [float(v) for s in sessions for v in s.get("sample_ms", [])]
+    walls = [s["wall_s"] for s in sessions if isinstance(s.get("wall_s"), int | float)]
+    last = sessions[-1] if sessions else {}
+    robots = [r for it in iterations for r in it.robots]
+    summary = run_summary(
+        scenario=meta.get("scenario", "?"),
+        controller=meta["controller"],
+        robots=meta["robots"],
+        mode="launch",
+        iterations=iterations,
+        converged=converged,
+        wall_s=float(sum(walls)),
+        run_id=last.get("run_id"),
+        endpoint=last.get("endpoint"),
+        samples=meta["samples"],
+        startup_s=last.get("startup_s"),
+        sample_ms_p50=percentile(sample_ms, 50),
+        sample_ms_p99=percentile(sample_ms, 99),
+        messages_rejected={
+            "orchestrator": int(sum(s.get("messages_rejected", 0) for s in sessions)),
+            "fleet": int(sum(r.messages_rejected for r in robots)),
+        },
+        radio=meta.get("impairments"),
+        command_delays=meta.get("command_delays"),
+        restarts=restarts,
+        messages_lost=int(sum(r.messages_lost for r in robots)),
+        degradation={name: int(sum(getattr(r, name) for r in robots)) for name in DEGRADATION},
+    )
+    for entry, it in zip(summary["iterations"], iterations, strict=True):
+        entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
+        counts = [0] * len(it.robots)
+        for r in restarts:
+            if r.get("q") == it.q and 1 <= r.get("robot", 0) <= len(counts):
+                counts[r["robot"] - 1] += 1
+        entry["restarts"] = counts
+    return summary
