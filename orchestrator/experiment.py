@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import io
 import itertools
 import json
 import math
@@ -62,6 +63,7 @@ from ildmpc.memory import INITIAL, LEARNING
 from ildmpc.metrics import stage_costs
 from ildmpc.radio import radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
+from runstore.rundir import RunLock, write_atomic, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 FACTORS = ("loss", "latency_ms", "jitter_ms", "burst", "impair", "seed", "kill")
@@ -312,7 +314,7 @@ def run_case(
     where = out / "cases" / f"{number:03d}"
     where.mkdir(parents=True, exist_ok=True)
     radio = where / "radio.json"
-    radio.write_text(json.dumps({"radio": case_radio(experiment, case)}, indent=2) + "\n")
+    write_json(radio, {"radio": case_radio(experiment, case)})
     run_dir = where / "run"
     argv = launch_argv(experiment, case, run_dir, radio)
     (where / "command.txt").write_text(" ".join(argv[1:]) + "\n")
@@ -570,10 +572,11 @@ def write_csv(path: Path, experiment: Experiment, results: list[CaseResult]) -> 
     names: list[str] = []
     for row in rows:
         names += [k for k in row if k not in names]
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=names)
-        writer.writeheader()
-        writer.writerows(rows)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=names)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, text.getvalue())
 
 
 def plot(path: Path, experiment: Experiment, results: list[CaseResult]) -> None:
@@ -679,10 +682,14 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / (
         datetime.now().strftime("%Y%m%d-%H%M%S") + f"-experiment-{experiment.name}"
     )
+    with RunLock(out, "experiment"):  # for the whole sweep; each case's launch has its own
+        return _sweep(args, experiment, out)
+
+
+def _sweep(args: argparse.Namespace, experiment: Experiment, out: Path) -> int:
     if (out / "results.json").exists():
         raise BadInput(f"--out: {out} already holds an experiment's results; choose another")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "experiment.toml").write_bytes(args.file.read_bytes())
+    write_atomic(out / "experiment.toml", args.file.read_bytes())
     console = Console(soft_wrap=True, highlight=False)
     install_signal_handlers()
     cases = experiment.cases()
@@ -724,23 +731,20 @@ def _write(out: Path, experiment: Experiment, results: list[CaseResult], console
         return
     factors = list(experiment.factors)
     write_csv(out / "results.csv", experiment, results)
-    (out / "results.json").write_text(
-        json.dumps(
-            {
-                "experiment": experiment.name,
-                "scenario": experiment.scenario.name,
-                "controller": experiment.controller,
-                "samples": experiment.scenario.samples,
-                "iterations": experiment.iterations,
-                "radio": experiment.radio,
-                "factors": experiment.factors,
-                "cases": [{**r.row(factors), "phi": r.phi, "kinds": r.kinds} for r in results],
-            },
-            indent=2,
-        )
-        + "\n"
+    write_json(
+        out / "results.json",
+        {
+            "experiment": experiment.name,
+            "scenario": experiment.scenario.name,
+            "controller": experiment.controller,
+            "samples": experiment.scenario.samples,
+            "iterations": experiment.iterations,
+            "radio": experiment.radio,
+            "factors": experiment.factors,
+            "cases": [{**r.row(factors), "phi": r.phi, "kinds": r.kinds} for r in results],
+        },
     )
-    (out / "results.md").write_text(markdown(experiment, results))
+    write_atomic(out / "results.md", markdown(experiment, results))
     if any(r.status == "ok" for r in results):
         plot(out / "plot.png", experiment, results)
     for table in rich_tables(experiment, results):
