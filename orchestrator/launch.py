@@ -384,10 +384,6 @@ def _remove(paths: list[Path]) -> None:
         if path.is_dir():
             shutil.rmtree(path, ignore_errors=True)
             continue
-        for leftover in (
-            path,
-            path.with_name(path.name + "-wal"),
-            path.with_name(path.name + "-shm"),
-        ):
+        for suffix in ("", "-wal", "-shm", ".committed"):
             with contextlib.suppress(FileNotFoundError):
-                leftover.unlink()
+                path.with_name(path.name + suffix).unlink()

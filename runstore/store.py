@@ -12,9 +12,11 @@ back is bit for bit what went in (−0.0, subnormals, inf and NaN included).
 The file is created whole (schema built under a temporary name, then renamed), so a
 `memory.sqlite` is either absent or a store: an empty (0-byte) one is refused, never
 written into. A writable open first checks the write-ahead log that a crashed writer left
-behind (`wal_problem`): SQLite would otherwise drop every frame after a damaged one, committed
-iterations included, without a word. `check()` is what `resume` runs before touching a
-run: SQLite's quick_check, every iteration's rows, every blob against its shape.
+behind (`wal_problem`, `lost_iterations`): SQLite would otherwise drop every frame after a
+damaged one, and a log cut short, committed iterations included, without a word; beside the
+store, `memory.sqlite.committed` counts the committed iterations for that check.
+`check()` is what `resume` runs before touching a run: SQLite's quick_check, every
+iteration's rows, every blob against its shape.
 
 A foreign process holding the write lock (a `sqlite3` shell, a backup tool) is waited for
 up to `busy_timeout` seconds (SQLite's busy handler, retried, with a warning), then the
@@ -68,7 +70,7 @@ from ildmpc.scenario import (
     resolve_scenario_path,
     scenario_from_dict,
 )
-from runstore.rundir import fsync_directory, os_problem
+from runstore.rundir import RunDirError, fsync_directory, os_problem, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -195,7 +197,7 @@ class IterationStore:
         if readonly and not self.path.is_file():
             raise StoreError(f"{self.path}: no iteration memory here")
         if not readonly:
-            problem = wal_problem(self.path)
+            problem = wal_problem(self.path) or lost_iterations(self.path)
             if problem is not None:
                 raise StoreError(problem)
         try:
@@ -348,6 +350,10 @@ class IterationStore:
                 self._insert_trajectory(conn, it, i, robot)
             if self.session is not None and self.session_state is not None:
                 self._write_session(conn, dict(self.session_state()))
+        try:  # after the commit, so that the count never runs ahead of the store
+            write_atomic(committed_mark(self.path), f"{len(self)}\n")
+        except RunDirError as exc:
+            log.warning("%s (the iteration is stored)", exc)
         log.debug("stored iteration %d (%d robots) in %s", it.q, n, self.path)
 
     def _insert_trajectory(
@@ -674,9 +680,8 @@ def wal_problem(db: Path) -> str | None:
     A WAL outlives its writer only when the writer died. SQLite then replays its frames up
     to the first one whose checksum fails and drops the rest without a word, committed
     transactions (iterations) included. Detected here: a damaged header; a frame of the
-    current log whose checksum fails while a commit of the current log follows it; a log
-    that ends inside a frame (truncated). A log cut exactly at a frame boundary cannot be
-    told from a shorter one."""
+    current log whose checksum fails while a commit of the current log follows it. A log
+    cut short is found by `lost_iterations`."""
     wal = db.with_name(db.name + "-wal")
     try:
         data = wal.read_bytes()
@@ -695,7 +700,7 @@ def wal_problem(db: Path) -> str | None:
     if magic not in _WAL_MAGIC or _wal_checksum(data[:24], big, 0, 0) != (c0, c1):
         return f"{damaged} (its header){refuse}"
     frame = 24 + page_size
-    count, rest = divmod(len(data) - 32, frame)
+    count = (len(data) - 32) // frame
     s0, s1 = c0, c1
     bad: int | None = None
     for i in range(count):
@@ -712,14 +717,44 @@ def wal_problem(db: Path) -> str | None:
         s0, s1 = _wal_checksum(data[at + 24 : at + frame], big, s0, s1)
         if (s0, s1) != (k0, k1):
             bad = i  # fine if only an unfinished transaction follows
-    if rest:
-        tail = data[32 + count * frame :]
-        if len(tail) < 16 or struct.unpack(">2I", tail[8:16]) == (salt1, salt2):
-            return (
-                f"{wal}: truncated write-ahead log (it ends {rest} bytes into frame "
-                f"{count + 1}){refuse}"
-            )
+    # A log that ends inside a frame is what a write stopped by a full disk or a crash
+    # leaves (that transaction never committed): not damage by itself. A log cut short
+    # of committed frames is found by the committed count (`lost_iterations`).
     return None
+
+
+def committed_mark(db: Path) -> Path:
+    """The file beside the store that counts its committed iterations (written after each
+    commit), against which a store whose log lost commits is told."""
+    return db.with_name(db.name + ".committed")
+
+
+def lost_iterations(db: Path) -> str | None:
+    """What the write-ahead log lost, or None: the store, read as SQLite reads it (a
+    read-only connection, which never checkpoints), holds fewer iterations than were
+    committed (the count written after each commit, which never runs ahead of the store:
+    the commit is on disk first)."""
+    wal = db.with_name(db.name + "-wal")
+    try:
+        mark = int(committed_mark(db).read_text().strip())
+        if wal.stat().st_size == 0:
+            return None
+    except (OSError, ValueError):
+        return None  # no log left behind, or no count to hold it against
+    try:
+        conn = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            (held,) = conn.execute("SELECT COUNT(*) FROM iterations").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return None  # the writable open says what is wrong
+    if held >= mark:
+        return None
+    return (
+        f"{db}: holds {held} iterations, {mark} were committed: its write-ahead log lost "
+        f"{mark - held} (truncated or damaged), so the store was not opened"
+    )
 
 
 def open_run_store(run_dir: Path, *, readonly: bool = False) -> IterationStore:
