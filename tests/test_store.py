@@ -338,3 +338,165 @@ def test_a_diverged_iteration_keeps_its_infinite_phi(tmp_path: Path) -> None:
             memory is not None and memory.fleet_phi == np.inf and memory.phi == it.phi_per_robot[0]
         )
         assert store.iterations()[0].phi == np.inf
+
+
+# --------------------------------------------------------------------------- issue 9
+
+
+def test_an_empty_file_is_refused_and_left_empty(tmp_path: Path) -> None:
+    empty = tmp_path / "memory.sqlite"
+    empty.write_bytes(b"")
+    for readonly in (False, True):
+        with pytest.raises(StoreError, match="0 bytes"):
+            IterationStore(empty, readonly=readonly)
+    assert empty.read_bytes() == b"" and sorted(tmp_path.iterdir()) == [empty]
+
+
+def test_a_new_store_appears_whole_and_checks_clean(tmp_path: Path) -> None:
+    path = tmp_path / "memory.sqlite"
+    with IterationStore(path) as store:
+        assert sorted(
+            p.name for p in tmp_path.iterdir() if not p.name.endswith(("-wal", "-shm"))
+        ) == ["memory.sqlite"]  # no temporary file left
+        for q in range(3):
+            store.save_iteration(make_iteration(q))
+        assert store.check() == []
+    assert (tmp_path / "memory.sqlite.committed").read_text() == "3\n"
+
+
+HOLD = textwrap.dedent(
+    """
+    import sqlite3, sys, time
+    conn = sqlite3.connect(sys.argv[1], isolation_level=None)
+    conn.execute("BEGIN IMMEDIATE")
+    print("locked", flush=True)
+    time.sleep(float(sys.argv[2]))
+    conn.execute("ROLLBACK")
+    """
+)
+
+
+@pytest.mark.parametrize(("hold_s", "wait_s", "stored"), [(2.0, 60.0, True), (600.0, 1.0, False)])
+def test_a_foreign_write_lock_is_waited_for_then_one_line(
+    tmp_path: Path, hold_s: float, wait_s: float, stored: bool
+) -> None:
+    path = tmp_path / "memory.sqlite"
+    IterationStore(path).close()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(path), str(hold_s)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
+        with IterationStore(path, busy_timeout=wait_s) as store:
+            if stored:
+                store.save_iteration(make_iteration(0))
+                assert store.finished() == [0]
+            else:
+                with pytest.raises(StoreError, match="another process has held its lock") as exc:
+                    store.save_iteration(make_iteration(0))
+                assert "\n" not in str(exc.value)
+    finally:
+        holder.kill()
+        holder.wait(timeout=10)
+    with IterationStore(path, readonly=True) as store:
+        assert store.finished() == ([0] if stored else [])
+
+
+def test_check_names_a_bad_blob_and_a_missing_row(tmp_path: Path) -> None:
+    path = tmp_path / "memory.sqlite"
+    with IterationStore(path) as store:
+        for q in range(2):
+            store.save_iteration(make_iteration(q))
+    conn = sqlite3.connect(path)
+    conn.execute("UPDATE trajectories SET u_shape = '12,3' WHERE q = 0 AND robot = 1")
+    conn.execute("DELETE FROM trajectories WHERE q = 1 AND robot = 0")
+    conn.commit()
+    conn.close()
+    with IterationStore(path) as store:
+        problems = store.check()
+    assert problems == [
+        "iteration 0, robot 2, u: shape (12, 3), expected (12, 2)",
+        "iteration 1: trajectories of robots [1] missing (expected 3 robots)",
+    ]
+
+
+def test_sessions_are_recorded_with_each_iteration(tmp_path: Path) -> None:
+    path = tmp_path / "memory.sqlite"
+    seen: list[int] = []
+    with IterationStore(path) as store:
+        store.begin_session("launch", run_id="a")
+        store.session_state = lambda: {"restarts": list(seen)}
+        store.save_iteration(make_iteration(0))
+        seen.append(7)  # after q 0 was stored: in the store with q 1, not before
+        store.save_iteration(make_iteration(1))
+    with IterationStore(path) as store:
+        store.begin_session("resume", run_id="b")
+        store.update_session(outcome="done")
+        sessions = store.sessions()
+    assert [(s["n"], s["mode"], s["run_id"]) for s in sessions] == [
+        (0, "launch", "a"),
+        (1, "resume", "b"),
+    ]
+    assert sessions[0]["restarts"] == [7] and sessions[1]["outcome"] == "done"
+
+
+def test_scenario_change_names_the_field() -> None:
+    from runstore.store import scenario_change
+
+    text = Path(load_scenario("lane-change").source).read_text()
+    assert scenario_change(text, text + "\n# a comment\n") is None
+    edited = text.replace("u_max = 2.0", "u_max = 1.5")
+    assert edited != text and scenario_change(text, edited) == "u_max"
+    assert scenario_change(text, "not toml [").startswith("the whole file")
+
+
+def test_a_run_lock_has_one_holder_and_dies_with_it(tmp_path: Path) -> None:
+    from runstore.rundir import RunDirError, RunLock
+
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; sys.path.insert(0, sys.argv[2]);"
+            "from pathlib import Path; from runstore.rundir import RunLock;"
+            "RunLock(Path(sys.argv[1]), 'launch').acquire(); print('held', flush=True);"
+            "time.sleep(600)",
+            str(tmp_path / "run"),
+            str(Path(__file__).resolve().parents[1]),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "held\n"
+        with pytest.raises(RunDirError, match=f"in use by pid {holder.pid} \\(a launch since"):
+            RunLock(tmp_path / "run", "resume").acquire()
+    finally:
+        holder.kill()
+        holder.wait(timeout=10)
+    with RunLock(tmp_path / "run", "resume") as lock:  # the kernel dropped the dead one's lock
+        assert lock.held
+
+
+def test_atomic_json_is_strict_and_whole_even_on_a_full_disk(tmp_path: Path) -> None:
+    from runstore.rundir import RunDirError, strict_json, write_json
+
+    assert json.loads(strict_json({"p": float("nan"), "q": [float("inf"), 1.5]})) == {
+        "p": None,
+        "q": [None, 1.5],
+    }
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        target = write_json(disk / "summary.json", {"old": True})
+        with pytest.raises(RunDirError, match="disk is full"):
+            write_json(target, {"big": "x" * 200_000})
+        assert json.loads(target.read_text()) == {"old": True}  # the old file, whole
+        assert sorted(p.name for p in disk.iterdir()) == ["summary.json"]  # no temporary
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
