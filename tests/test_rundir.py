@@ -196,10 +196,10 @@ def test_a_busy_run_directory_refuses_launch_resume_and_experiment_and_changes_n
     experiment = REPO / "experiments" / "loss-sweep.toml"
     with held_lock(out) as pid:
         before = snapshot(out)
-        refused = [
-            run(launch_argv(out, *SHORT)),
-            run(orchestrator("resume", str(out), "--no-dashboard")),
-            run(orchestrator("experiment", str(experiment), "--out", str(out))),
+        refused = [  # a refusal is quick; the bound only stops a run that was not refused
+            run(launch_argv(out, *SHORT), timeout=60),
+            run(orchestrator("resume", str(out), "--no-dashboard"), timeout=60),
+            run(orchestrator("experiment", str(experiment), "--out", str(out)), timeout=60),
         ]
         for result in refused:
             assert_one_line(result, f"in use by pid {pid}")
@@ -435,7 +435,8 @@ def test_a_foreign_write_lock_longer_than_five_seconds_is_waited_out(tmp_path: P
     out = tmp_path / "run"
     with running_logged(launch_argv(out, *SHORT, *PATIENT), tmp_path / "stderr") as proc:
         line_starting(proc, "router:")
-        with running([sys.executable, "-c", HOLDER, str(out / "memory.sqlite"), "7"]) as holder:
+        # 15 s: well past SQLite's default busy timeout of 5 s, which aborted the run.
+        with running([sys.executable, "-c", HOLDER, str(out / "memory.sqlite"), "15"]) as holder:
             line_starting(holder, "locked")
             proc.communicate(timeout=TIMEOUT)
             holder.communicate(timeout=60)
