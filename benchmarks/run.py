@@ -20,7 +20,6 @@ import gc
 import importlib.util
 import json
 import logging
-import math
 import os
 import platform
 import signal
@@ -38,6 +37,7 @@ from benchmarks.simulate_time import time_simulate, time_simulate_single_thread
 from benchmarks.timing import OURS, PEERS, load_average, run_interleaved, summarise
 from benchmarks.workload import build_workload
 from ildmpc.scenario import ScenarioError, load_scenario
+from runstore.rundir import finite_or_null
 
 log = logging.getLogger("benchmarks")
 
@@ -308,21 +308,10 @@ def benchmark(settings: dict[str, Any], argv: Sequence[str]) -> dict[str, Any]:
     return results
 
 
-def _finite(value: Any) -> Any:
-    """NaN and infinities become null: results.json stays strict JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def write(results: dict[str, Any], out: Path) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / "results.json", out / "results.md"
-    text = json.dumps(_finite(results), indent=2, allow_nan=False)
+    text = json.dumps(finite_or_null(results), indent=2, allow_nan=False)  # strict JSON
     json_path.write_text(text + "\n", encoding="utf-8")
     md_path.write_text(render_markdown(results), encoding="utf-8")
     return json_path, md_path

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import re
 import secrets
@@ -50,9 +51,10 @@ from orchestrator.supervision import (
     secure_deployment,
 )
 from runstore.rundir import RunLock, write_json
-from runstore.store import FILENAME, IterationStore, scenario_meta
+from runstore.store import FILENAME, IterationStore, StoreError, scenario_meta
 from runstore.summary import launch_summary
 
+log = logging.getLogger(__name__)
 _ENDPOINT = re.compile(r"tcp/[^\s:/]+:\d{1,5}|tls/[^\s:/]+:\d{1,5}|tcp/\[[0-9a-fA-F:]+\]:\d{1,5}")
 
 
@@ -280,9 +282,14 @@ def run_in(
     written: list[Path] = [path] if new_store else []  # what a refused launch takes back
     with IterationStore(path) as store:
         if not resuming and (len(store) or store.meta()):
+            hint = (
+                f"resume it (python -m orchestrator resume {out}) or "
+                if store.meta().get("mode") == "launch"
+                else ""
+            )
             raise BadInput(
-                f"{store.path}: already holds {len(store)} iterations of another run; resume "
-                f"it (python -m orchestrator resume {out}) or choose another --out"
+                f"{store.path}: already holds {len(store)} iterations of another run; "
+                f"{hint}choose another --out"
             )
         if radio is not None:
             config.relay = True
@@ -341,14 +348,14 @@ def run_in(
                 store.close()
                 _remove(written)
             else:
-                store.update_session(outcome=f"refused: {problem}")
+                _record_outcome(store, f"refused: {problem}")
             raise BadInput(f"--listen: {problem}") from None
         except FleetFailure as exc:
-            store.update_session(outcome=f"failed: {exc}")
+            _record_outcome(store, f"failed: {exc}")
             errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
         except Terminated:
-            store.update_session(outcome="terminated (SIGTERM)")
+            _record_outcome(store, "terminated (SIGTERM)")
             errors.print("launch: terminated (SIGTERM); every process stopped")
             return 128 + signal.SIGTERM
         store.update_session(outcome="done", wall_s=result.wall_s)
@@ -387,3 +394,12 @@ def _remove(paths: list[Path]) -> None:
         for suffix in ("", "-wal", "-shm", ".committed"):
             with contextlib.suppress(FileNotFoundError):
                 path.with_name(path.name + suffix).unlink()
+
+
+def _record_outcome(store: IterationStore, outcome: str) -> None:
+    """The session's end in the store, as far as the store can take it: a run that is
+    failing already is not to fail on its record (a full disk, say) instead."""
+    try:
+        store.update_session(outcome=outcome)
+    except StoreError as exc:
+        log.warning("%s", exc)
