@@ -298,8 +298,13 @@ def test_restarts_of_finished_iterations_survive_a_resume(tmp_path: Path) -> Non
     argv = launch_argv(out, *SHORT, "--kill", "2@0:5", "--plan-timeout", "0.5")
     with running_logged(argv, tmp_path / "launch.stderr") as proc:
         kill_after(proc, "  iteration 1")
-    resumed = run(orchestrator("resume", str(out), "--no-dashboard"))
-    assert resumed.returncode == 0, resumed.stderr
+    # Two resumes at once (case 1): the second is refused, naming the first, which runs on.
+    resume = orchestrator("resume", str(out), "--no-dashboard")
+    with running_logged(resume, tmp_path / "resume.stderr") as first:
+        line_starting(first, "resuming")
+        assert_one_line(run(resume, timeout=60), f"in use by pid {first.pid}")
+        first.communicate(timeout=TIMEOUT)
+        assert first.returncode == 0, (tmp_path / "resume.stderr").read_text()
     s = strict(out / "summary.json")
     assert [(r["robot"], r["q"]) for r in s["restarts"]] == [(2, 0)]
     assert s["iterations"][0]["restarts"] == [0, 1, 0]
