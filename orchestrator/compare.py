@@ -15,7 +15,6 @@ draws ILDMPC against RMPC, and `report DIR/rmpc` reports the RMPC run alone.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
 from typing import Any
 
@@ -38,6 +37,7 @@ from orchestrator.simulate import (
     summarise,
     write_summary,
 )
+from runstore.rundir import write_json
 
 BASELINE_DIR = "rmpc"  # the RMPC run's directory inside a compare run's directory
 CONTROLLERS = ("ildmpc", "dmpc", "rmpc")  # the table's columns, before Φ*'s
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
             on_rmpc=rmpc_store.save_iteration,
         )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json(out / "compare.json", result)  # atomic, strict JSON
     write_summary(out, summarise(runs[0], "simulate"))
     write_summary(baseline, summarise(runs[1], "simulate"))
     console = Console()

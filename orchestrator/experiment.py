@@ -317,7 +317,7 @@ def run_case(
     write_json(radio, {"radio": case_radio(experiment, case)})
     run_dir = where / "run"
     argv = launch_argv(experiment, case, run_dir, radio)
-    (where / "command.txt").write_text(" ".join(argv[1:]) + "\n")
+    write_atomic(where / "command.txt", " ".join(argv[1:]) + "\n")
     started = time.perf_counter()
     with open(where / "stdout.txt", "wb") as stdout, open(where / "stderr.txt", "wb") as stderr:
         proc = subprocess.Popen(
