@@ -133,7 +133,7 @@ def _resume(args: argparse.Namespace, path: Path) -> int:
         done = store.iterations()
         if schedule.next(done) is None:  # complete: the store alone says so
             summary = launch_summary(store, converged=schedule.converged(done))
-            _complete(console, args.dir, len(done), summary)
+            _complete(console, args.dir, len(done), summary, recorded=bool(store.sessions()))
             return EXIT_OK
     console.print(
         f"resuming {args.dir}: {len(finished)} iterations finished "
@@ -178,14 +178,19 @@ def _recorded_scenario(
     return given
 
 
-def _complete(console: Console, directory: Path, count: int, summary: dict[str, Any]) -> None:
-    """A complete run: its summary.json is the store's, rewritten if it is not."""
+def _complete(
+    console: Console, directory: Path, count: int, summary: dict[str, Any], *, recorded: bool
+) -> None:
+    """A complete run: its summary.json is the store's, rewritten when it is missing or
+    unreadable, or differs while the store holds the whole record (`recorded`: sessions; a
+    store from before them cannot say what the old summary's timings were)."""
     target = directory / "summary.json"
     try:
         existing = json.loads(target.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         existing = None
-    if existing == json.loads(strict_json(summary)):
+    rebuilt = json.loads(strict_json(summary))
+    if existing == rebuilt or (existing is not None and not recorded):
         console.print(
             f"resume: {directory} is complete ({count} iterations); nothing to do "
             f"(summary: {target})"
@@ -194,6 +199,6 @@ def _complete(console: Console, directory: Path, count: int, summary: dict[str, 
     write_json(target, summary)
     console.print(
         f"resume: {directory} is complete ({count} iterations); its summary.json was "
-        f"{'missing' if not target.exists() or existing is None else 'out of date'}: "
-        f"rewritten from the store ({target})"
+        f"{'missing or unreadable' if existing is None else 'out of date'}: rewritten from "
+        f"the store ({target})"
     )

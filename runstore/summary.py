@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ildmpc.summary import DEGRADATION, run_summary
-from runstore.store import IterationStore, StoreError
+from runstore.store import IterationStore, StoreError, scenario_from_meta
 
 
 def percentile(values: list[float], p: float) -> float:
@@ -43,7 +43,7 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
     last = sessions[-1] if sessions else {}
     robots = [r for it in iterations for r in it.robots]
     summary = run_summary(
-        scenario=meta.get("scenario", "?"),
+        scenario=meta["scenario"] if "scenario" in meta else _scenario_name(meta, store),
         controller=meta["controller"],
         robots=meta["robots"],
         mode="launch",
@@ -74,3 +74,11 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
                 counts[r["robot"] - 1] += 1
         entry["restarts"] = counts
     return summary
+
+
+def _scenario_name(meta: dict[str, Any], store: IterationStore) -> str:
+    """The scenario's name for a store from before launches recorded it."""
+    try:
+        return scenario_from_meta(meta, where=str(store.path)).name
+    except StoreError:
+        return "?"
