@@ -28,16 +28,16 @@ import argparse
 import itertools
 import logging
 import secrets
-import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from fleetlink.options import positive_seconds
+from fleetlink.options import BadInput, positive_seconds
 from fleetlink.session import (
-    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -515,21 +515,57 @@ def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.
     raise AssertionError("unreachable")
 
 
-def serve(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class AgentOptions:
+    """The agent's command line, parsed and validated once (`agent_options`)."""
+
+    scenario: Scenario
+    robot: int  # 0-based
+    keys: Keys
+    connect: str
+    zenoh_config: Path | None
+    plan_timeout: float
+    memory_timeout: float
+    join_timeout: float
+    lease_ms: int
+    relay: bool
+
+
+def agent_options(args: argparse.Namespace) -> AgentOptions:
+    """Bad input raises BadInput (or ScenarioError): one line, exit status 2."""
     scenario = child_scenario(args)
     if not 1 <= args.robot <= scenario.n:
-        print(
-            f"python -m agents: error: --robot: {args.robot} is not a robot of "
-            f"{scenario.name} (1 … {scenario.n})",
-            file=sys.stderr,
+        raise BadInput(
+            f"--robot: {args.robot} is not a robot of {scenario.name} (1 … {scenario.n})"
         )
-        return EXIT_BAD_INPUT
-    robot = args.robot - 1
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
-        print(f"python -m agents: error: --run-id: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        raise BadInput(f"--run-id: {exc}") from None
+    # The lease this client announces is how long the router waits for a sign of it: a
+    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
+    if not 100 <= args.lease <= 600_000:
+        raise BadInput(f"--lease: {args.lease} ms is not 100 … 600000")
+    return AgentOptions(
+        scenario=scenario,
+        robot=args.robot - 1,
+        keys=keys,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        plan_timeout=args.plan_timeout,
+        memory_timeout=args.memory_timeout,
+        join_timeout=args.join_timeout,
+        lease_ms=args.lease,
+        relay=args.relay,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    return run_agent(agent_options(args))
+
+
+def run_agent(opts: AgentOptions) -> int:
+    scenario, robot, keys = opts.scenario, opts.robot, opts.keys
     # The learning step imports scipy.optimize on first use (ildmpc/learning.py): about
     # 0.3 s of CPU per agent. Done here, it is part of start-up; left to the first learning
     # iteration, every agent of the fleet would import it at the same moment and stall the
@@ -537,24 +573,16 @@ def serve(args: argparse.Namespace) -> int:
     import scipy.optimize  # noqa: F401
 
     events = EventQueue()
-    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
-    # The lease this client announces is how long the router waits for a sign of it: a
-    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
-    if not 100 <= args.lease <= 600_000:
-        print(
-            f"python -m agents: error: --lease: {args.lease} ms is not 100 … 600000",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
-    conf.insert_json5("transport/link/tx/lease", str(args.lease))
+    conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
+    conf.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
-    session = open_when_there(conf, args.connect, args.join_timeout)
+    session = open_when_there(conf, opts.connect, opts.join_timeout)
     if session is None:
         log.error(
             "agent %d: cannot connect to %s within %g s (--join-timeout)",
-            args.robot,
-            args.connect,
-            args.join_timeout,
+            robot + 1,
+            opts.connect,
+            opts.join_timeout,
         )
         return EXIT_FAILURE
     with session:
@@ -563,11 +591,11 @@ def serve(args: argparse.Namespace) -> int:
             robot,
             keys,
             session,
-            plan_timeout=args.plan_timeout,
-            memory_timeout=args.memory_timeout,
-            relay=args.relay,
+            plan_timeout=opts.plan_timeout,
+            memory_timeout=opts.memory_timeout,
+            relay=opts.relay,
         )
-        state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
+        state_key = keys.radio_state(robot) if opts.relay else keys.state(robot)
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
             session.declare_subscriber(state_key, events.sample_handler("state")),
@@ -576,19 +604,19 @@ def serve(args: argparse.Namespace) -> int:
             ),
         ]
         for j in agent.sources:
-            key = keys.radio(robot, j) if args.relay else keys.plan(j)
+            key = keys.radio(robot, j) if opts.relay else keys.plan(j)
             subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
-        if args.relay:
+        if opts.relay:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
-            if not agent.await_orchestrator(events, args.join_timeout):
+            if not agent.await_orchestrator(events, opts.join_timeout):
                 raise AgentError(
-                    f"agent {args.robot}: no orchestrator of run {keys.run_id} within "
-                    f"{args.join_timeout:g} s (--join-timeout)"
+                    f"agent {robot + 1}: no orchestrator of run {keys.run_id} within "
+                    f"{opts.join_timeout:g} s (--join-timeout)"
                 )
             if not agent.join():
-                raise AgentError(f"agent {args.robot}: the orchestrator never answered its join")
+                raise AgentError(f"agent {robot + 1}: the orchestrator never answered its join")
             while not agent.done:
                 event = events.get(agent.timeout())
                 if event is not None:
@@ -603,7 +631,7 @@ def serve(args: argparse.Namespace) -> int:
                 entity.undeclare()
         log.info(
             "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
-            args.robot,
+            robot + 1,
             time.process_time(),
             agent.busy_s,
             agent.solve_s,

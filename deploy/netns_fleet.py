@@ -201,9 +201,9 @@ def _die_with_this_script() -> None:
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
     """The options that make every process build exactly this scenario (launch's rule)."""
-    from fleetlink.session import child_scenario_argv
+    from fleetlink.options import ScenarioChoice
 
-    return child_scenario_argv(args)
+    return ScenarioChoice.of(args).argv()
 
 
 def check_scenario(args: argparse.Namespace) -> int:

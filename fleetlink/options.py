@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from ildmpc.formation import GRAPHS, scale_formation
 from ildmpc.iteration import CONTROLLERS
@@ -88,17 +89,58 @@ def positive_seconds(text: str) -> float:
     return value
 
 
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    scenario = load_scenario(args.scenario)
-    graph = getattr(args, "graph", None)
-    if args.robots is not None or graph is not None:
-        scenario = scale_formation(
-            scenario, args.robots or scenario.n, graph=graph, seed=getattr(args, "graph_seed", 0)
+@dataclass(frozen=True)
+class ScenarioChoice:
+    """The scenario options, parsed: which scenario, and how it is reshaped. A child
+    process is started with `argv()` and so builds exactly the same scenario."""
+
+    scenario: str = DEFAULT_SCENARIO  # a built-in name or a TOML file
+    robots: int | None = None
+    graph: str | None = None
+    graph_seed: int = 0
+    samples: int | None = None
+    nominal: bool = False
+
+    @classmethod
+    def of(cls, args: Any) -> ScenarioChoice:
+        """From a parsed command line (a command may lack --graph or --samples)."""
+        return cls(
+            scenario=args.scenario,
+            robots=args.robots,
+            graph=getattr(args, "graph", None),
+            graph_seed=getattr(args, "graph_seed", 0),
+            samples=getattr(args, "samples", None),
+            nominal=args.nominal,
         )
-    scenario = shorten(scenario, getattr(args, "samples", None))
-    if args.nominal:
-        scenario = scenario.nominal()
-    return scenario
+
+    def load(self) -> Scenario:
+        scenario = load_scenario(self.scenario)
+        if self.robots is not None or self.graph is not None:
+            scenario = scale_formation(
+                scenario, self.robots or scenario.n, graph=self.graph, seed=self.graph_seed
+            )
+        scenario = shorten(scenario, self.samples)
+        return scenario.nominal() if self.nominal else scenario
+
+    def argv(self) -> list[str]:
+        """The options that make a child build exactly this scenario."""
+        name = self.scenario
+        if Path(name).exists():  # a file: pass it absolute; a built-in name stays a name
+            name = str(Path(name).resolve())
+        argv = ["--scenario", name]
+        if self.robots is not None:
+            argv += ["--robots", str(self.robots)]
+        if self.graph is not None:
+            argv += ["--graph", self.graph, "--graph-seed", str(self.graph_seed)]
+        if self.nominal:
+            argv.append("--nominal")
+        if self.samples is not None:
+            argv += ["--samples", str(self.samples)]
+        return argv
+
+
+def scenario_from_args(args: Any) -> Scenario:
+    return ScenarioChoice.of(args).load()
 
 
 def shorten(scenario: Scenario, samples: int | None) -> Scenario:

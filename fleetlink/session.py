@@ -24,7 +24,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
-from fleetlink.options import positive_int, scenario_from_args
+from fleetlink.options import BadInput, ScenarioChoice, positive_int
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
@@ -284,24 +284,7 @@ def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def child_scenario(args: argparse.Namespace) -> Scenario:
-    return scenario_from_args(args)
-
-
-def child_scenario_argv(args: argparse.Namespace) -> list[str]:
-    """The options that make a child build exactly the orchestrator's scenario."""
-    name = args.scenario
-    if Path(name).exists():  # a file: pass it absolute; a built-in name stays a name
-        name = str(Path(name).resolve())
-    argv = ["--scenario", name]
-    if args.robots is not None:
-        argv += ["--robots", str(args.robots)]
-    if getattr(args, "graph", None) is not None:
-        argv += ["--graph", args.graph, "--graph-seed", str(args.graph_seed)]
-    if args.nominal:
-        argv.append("--nominal")
-    if getattr(args, "samples", None) is not None:
-        argv += ["--samples", str(args.samples)]
-    return argv
+    return ScenarioChoice.of(args).load()
 
 
 def run_main(
@@ -329,7 +312,7 @@ def run_main(
         return EXIT_BAD_INPUT
     try:
         return body(args)
-    except ScenarioError as exc:
+    except (ScenarioError, BadInput) as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (KeyboardInterrupt, Terminated):

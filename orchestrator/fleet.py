@@ -34,7 +34,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,16 +114,18 @@ class Fault:
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class FleetConfig:
+    """What the networked run needs, validated (orchestrator/launch.py builds it once)."""
+
     scenario: Scenario
-    scenario_argv: list[str]  # makes a child build exactly `scenario`
+    scenario_argv: tuple[str, ...]  # makes a child build exactly `scenario`
     controller: str
     iterations: int
     run_id: str
     listen: str | None = None  # None: tcp/127.0.0.1:<a free port>
     zenoh_config: Path | None = None  # the router's base config (e.g. deploy/, --secure)
-    child_configs: dict[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
+    child_configs: Mapping[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
@@ -136,7 +138,7 @@ class FleetConfig:
     key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
-    faults: Sequence[Fault] = ()
+    faults: tuple[Fault, ...] = ()
     remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
 

@@ -10,6 +10,8 @@ import re
 import secrets
 import signal
 import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,7 @@ from rich.console import Console
 
 from fleetlink.options import (
     BadInput,
+    ScenarioChoice,
     add_scenario_options,
     default_out,
     non_negative_int,
@@ -29,8 +32,6 @@ from fleetlink.session import (
     EXIT_OK,
     Terminated,
     add_zenoh_arguments,
-    child_scenario,
-    child_scenario_argv,
     install_signal_handlers,
 )
 from fleetview.dashboard import Dashboard, FleetMonitor
@@ -43,10 +44,10 @@ from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
 from orchestrator.supervision import (
     add_supervision_options,
-    apply_supervision,
     launch_options,
     restart_summary,
     secure_deployment,
+    supervision_settings,
 )
 from runstore.store import IterationStore, StoreError, scenario_meta
 
@@ -189,8 +190,31 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def config_from_args(args: argparse.Namespace) -> FleetConfig:
-    scenario = child_scenario(args)
+@dataclass(frozen=True)
+class LaunchConfig:
+    """`launch`'s command line, parsed and validated once (`launch_config`): what the rest
+    of the run takes instead of the argparse namespace."""
+
+    choice: ScenarioChoice
+    fleet: FleetConfig
+    radio: RadioConfig | None
+    out: Path
+    dashboard: bool  # wanted (shown only when stdout is a terminal)
+    report: bool
+    secure: bool
+    resuming: bool  # orchestrator/resume.py: the store holds this run's first iterations
+    options: Mapping[str, Any]  # the launch options as run metadata (resume reads them back)
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.fleet.scenario
+
+
+def launch_config(args: argparse.Namespace) -> LaunchConfig:
+    """Parse and check every launch option; bad input raises BadInput or ScenarioError
+    before anything is written."""
+    choice = ScenarioChoice.of(args)
+    scenario = choice.load()
     if args.listen is not None and not _ENDPOINT.fullmatch(args.listen):
         raise BadInput(f"--listen: {args.listen!r} is not an endpoint like tcp/127.0.0.1:7447")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
@@ -198,21 +222,44 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     run_id = args.run_id or datetime.now().strftime("%Y%m%d%H%M%S-") + secrets.token_hex(3)
     if not re.fullmatch(r"[A-Za-z0-9_\-]{1,64}", run_id):
         raise BadInput(f"--run-id: {run_id!r} must be 1–64 of A–Z a–z 0–9 _ -")
-    return FleetConfig(
-        scenario=scenario,
-        scenario_argv=child_scenario_argv(args),
-        controller=args.controller,
-        iterations=scenario.iterations if args.iterations is None else args.iterations,
-        run_id=run_id,
-        listen=args.listen,
-        zenoh_config=args.zenoh_config,
-        realtime=args.realtime,
-        relay=args.relay,
-        plan_timeout=args.plan_timeout,
-        cmd_timeout=args.cmd_timeout,
-        startup_timeout=args.startup_timeout,
-        stall_timeout=args.stall_timeout,
-        verbose=args.verbose,
+    radio = radio_from_args(args, scenario)
+    out = args.out or default_out("launch", scenario)
+    realtime = args.realtime
+    fleet = FleetConfig(
+        **{
+            "scenario": scenario,
+            "scenario_argv": tuple(choice.argv()),
+            "controller": args.controller,
+            "iterations": scenario.iterations if args.iterations is None else args.iterations,
+            "run_id": run_id,
+            "listen": args.listen,
+            "zenoh_config": args.zenoh_config,
+            "realtime": realtime,
+            "relay": args.relay or radio is not None,
+            # What the plant's radio reads (written when the run starts), and a record.
+            "radio": None if radio is None else out / "radio.json",
+            "command_delays": ()
+            if radio is None
+            else tuple(planned_delays(radio, scenario, realtime=realtime)),
+            "plan_timeout": args.plan_timeout,
+            "cmd_timeout": args.cmd_timeout,
+            "startup_timeout": args.startup_timeout,
+            "stall_timeout": args.stall_timeout,
+            "verbose": args.verbose,
+            **supervision_settings(args, scenario),
+        }
+    )
+    resuming = bool(getattr(args, "resume", False))
+    return LaunchConfig(
+        choice=choice,
+        fleet=fleet,
+        radio=radio,
+        out=out,
+        dashboard=not args.no_dashboard,
+        report=args.report,
+        secure=args.secure,
+        resuming=resuming,
+        options={} if resuming else launch_options(args),
     )
 
 
@@ -221,18 +268,18 @@ def percentile(values: list[float], p: float) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
-    scenario = config.scenario
-    radio = radio_from_args(args, scenario)
-    apply_supervision(args, config)
-    resuming = bool(getattr(args, "resume", False))  # orchestrator/resume.py
-    out = args.out or default_out("launch", scenario)
+    return run_launch(launch_config(args))
+
+
+def run_launch(launch: LaunchConfig) -> int:
+    """The networked run of a validated configuration."""
+    config, scenario, radio, out = launch.fleet, launch.scenario, launch.radio, launch.out
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
 
     dash: Dashboard | None = None
-    if console.is_terminal and not args.no_dashboard:
+    if console.is_terminal and launch.dashboard:
         monitor = FleetMonitor(
             scenario,
             run_id=config.run_id,
@@ -260,19 +307,20 @@ def run(args: argparse.Namespace) -> int:
     except StoreError as exc:
         raise BadInput(str(exc)) from None
     with store:
-        previous = store.iterations() if resuming else []
-        if len(store) and not resuming:
+        previous = store.iterations() if launch.resuming else []
+        if len(store) and not launch.resuming:
             raise BadInput(
                 f"{store.path}: already holds {len(store)} iterations of another run; "
                 "choose another --out"
             )
+        choice = launch.choice
         store.set_meta(
             **scenario_meta(
-                args.scenario,
+                choice.scenario,
                 robots=scenario.n,
-                nominal=args.nominal,
-                graph=args.graph,
-                graph_seed=args.graph_seed,
+                nominal=choice.nominal,
+                graph=choice.graph,
+                graph_seed=choice.graph_seed,
             ),
             samples=scenario.samples,
             controller=config.controller,
@@ -281,14 +329,12 @@ def run(args: argparse.Namespace) -> int:
             run_id=config.run_id,
             seed=None if radio is None else radio.seed,
             impairments=None if radio is None else radio.as_dict(),
-            **({} if resuming else {"launch_options": launch_options(args)}),
+            **({} if launch.resuming else {"launch_options": dict(launch.options)}),
         )
-        secure = secure_deployment(args, config, out)
-        if secure is not None:
+        if launch.secure:
+            config, secure = secure_deployment(config, out)
             console.print(f"secure: credentials and access control in {secure.directory}")
-        if radio is not None:  # what the plant's radio reads, and a record
-            config.relay, config.radio = True, out / "radio.json"
-            config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
+        if radio is not None and config.radio is not None:
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
         try:
@@ -350,5 +396,5 @@ def run(args: argparse.Namespace) -> int:
         f"converged: {result.converged}"
     )
     console.print(f"summary: {path}")
-    finish(console, out, make_report=args.report)
+    finish(console, out, make_report=launch.report)
     return EXIT_OK

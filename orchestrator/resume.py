@@ -99,10 +99,10 @@ def run(args: argparse.Namespace) -> int:
     largs.verbose = args.verbose
     largs.resume = True
     console = Console(soft_wrap=True, highlight=False)
-    config = launch.config_from_args(largs)  # bad stored options are bad input here
+    config = launch.launch_config(largs)  # bad stored options are bad input here
     with IterationStore(path, readonly=True) as store:
         done = store.iterations()
-    schedule = Schedule(config.scenario, config.controller, config.iterations)
+    schedule = Schedule(config.scenario, config.fleet.controller, config.fleet.iterations)
     if schedule.next(done) is None and (args.dir / "summary.json").is_file():
         console.print(
             f"resume: {args.dir} is complete ({len(done)} iterations); nothing to do "
@@ -122,6 +122,6 @@ def run(args: argparse.Namespace) -> int:
                 {"at": datetime.now().isoformat(timespec="seconds"), "from": len(finished)},
             ]
         )
-    status = launch.run(largs)
+    status = launch.run_launch(config)
     console.print(f"resume: {time.perf_counter() - started:.2f} s in all")
     return status

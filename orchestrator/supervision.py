@@ -24,12 +24,14 @@ from __future__ import annotations
 import argparse
 import re
 import signal
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from fleetlink.options import BadInput, non_negative_int
 from fleetlink.secure import Deployment, read_deployment, write_deployment
 from fleetlink.session import RunKeyError, read_key_file
+from ildmpc.scenario import Scenario
 from ildmpc.wire import Keys
 from orchestrator.fleet import Fault, Fleet, FleetConfig
 
@@ -113,9 +115,10 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
-    """Fill `config` from the options; bad input raises BadInput (before any file)."""
-    n, samples = config.scenario.n, config.scenario.samples
+def supervision_settings(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
+    """The FleetConfig fields these options set; bad input raises BadInput (before any
+    file is written)."""
+    n, samples = scenario.n, scenario.samples
     faults = []
     for flag, sig in (("kill", signal.SIGKILL), ("hang", signal.SIGSTOP)):
         for robot, q, k in getattr(args, flag, []):
@@ -136,6 +139,13 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             "--remote-agents with --secure: remote agents need their credentials before the run; "
             "write one with python -m fleetlink.secure and give --deployment"
         )
+    settings: dict[str, Any] = {
+        "remote": tuple(robot - 1 for robot in args.remote),
+        "faults": tuple(faults),
+        "max_restarts": args.max_restarts,
+        "lease_ms": args.lease,
+    }
+    key_file: Path | None = args.key_file
     if args.deployment is not None:
         if args.secure or args.zenoh_config is not None:
             raise BadInput(
@@ -153,35 +163,29 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             raise BadInput(
                 f"--deployment: it is for {deployment.robots} robots, the scenario has {n}"
             )
-        config.run_id = deployment.run_id
-        config.zenoh_config = deployment.router
-        config.child_configs = dict(deployment.clients)
-        if args.key_file is None and deployment.key_file is not None:
-            args.key_file = deployment.key_file
-    config.remote = tuple(robot - 1 for robot in args.remote)
-    config.faults = faults
-    config.max_restarts = args.max_restarts
-    config.lease_ms = args.lease
-    if args.key_file is not None:
+        settings["run_id"] = deployment.run_id
+        settings["zenoh_config"] = deployment.router
+        settings["child_configs"] = dict(deployment.clients)
+        if key_file is None:
+            key_file = deployment.key_file
+    if key_file is not None:
         try:
-            config.key = read_key_file(args.key_file)
+            settings["key"] = read_key_file(key_file)
         except RunKeyError as exc:
             raise BadInput(str(exc)) from None
+    return settings
 
 
-def secure_deployment(
-    args: argparse.Namespace, config: FleetConfig, out: Path
-) -> Deployment | None:
-    """With --secure: write the run's credentials and access control under `out` and point
-    the router and every child at them."""
-    if not args.secure:
-        return None
+def secure_deployment(config: FleetConfig, out: Path) -> tuple[FleetConfig, Deployment]:
+    """--secure: write the run's credentials and access control under `out`; the config
+    that points the router and every child at them."""
     deployment = write_deployment(
         out / "secure" / config.run_id, Keys(config.run_id), config.scenario
     )
-    config.zenoh_config = deployment.router
-    config.child_configs = dict(deployment.clients)
-    return deployment
+    return (
+        replace(config, zenoh_config=deployment.router, child_configs=dict(deployment.clients)),
+        deployment,
+    )
 
 
 def launch_options(args: argparse.Namespace) -> dict[str, Any]:

@@ -17,17 +17,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 import tomllib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from fleetlink.options import BadInput
 from fleetlink.session import (
-    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -364,30 +364,60 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def serve(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class PlantOptions:
+    """The plant's command line, parsed and validated once (`plant_options`)."""
+
+    scenario: Scenario
+    keys: Keys
+    connect: str
+    zenoh_config: Path | None
+    cmd_timeout: float
+    realtime: bool
+    radio: RadioConfig | None  # None: no relay
+
+
+def plant_options(args: argparse.Namespace) -> PlantOptions:
+    """Bad input raises BadInput (or ScenarioError): one line, exit status 2."""
     scenario = child_scenario(args)
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
-        print(f"python -m plant: error: --run-id: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        raise BadInput(f"--run-id: {exc}") from None
     radio = load_radio(args.radio, scenario) if args.radio else None
     if radio is None and args.relay:
         radio = RadioConfig()
+    return PlantOptions(
+        scenario=scenario,
+        keys=keys,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        cmd_timeout=args.cmd_timeout,
+        realtime=args.realtime,
+        radio=radio,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    return run_plant(plant_options(args))
+
+
+def run_plant(opts: PlantOptions) -> int:
+    scenario, keys, radio = opts.scenario, opts.keys, opts.radio
     events = EventQueue()
-    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
+    conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        log.error("cannot connect to %s: %s", args.connect, exc)
+        log.error("cannot connect to %s: %s", opts.connect, exc)
         return EXIT_FAILURE
     with session:
         emulator = PlantEmulator(
             scenario,
             keys,
             session,
-            cmd_timeout=args.cmd_timeout,
-            realtime=args.realtime,
+            cmd_timeout=opts.cmd_timeout,
+            realtime=opts.realtime,
             radio=radio,
         )
         subs = [
