@@ -49,6 +49,7 @@ from fleetlink.session import (
     run_main,
     zenoh_config,
 )
+from fleetlink.trace import Trace, trace_from_env
 from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
@@ -103,8 +104,10 @@ class Agent:
         plan_timeout: float,
         memory_timeout: float,
         relay: bool = False,
+        trace: Trace | None = None,
     ) -> None:
         self.scenario = scenario
+        self.trace = trace
         self.robot = robot
         self.keys = keys
         self.session = session
@@ -153,6 +156,9 @@ class Agent:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "state":
+            if self.trace is not None and len(event) > 3:
+                self._traced_state(event[1], event[2], event[3])
+                return
             self._on_state(event[1], event[2])
         elif tag == "plan":
             self._on_plan(event[1], event[2], event[3])
@@ -191,6 +197,17 @@ class Agent:
         self.state, self.state_seen = msg, (msg.q, msg.k)
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
+
+    def _traced_state(self, key: str, payload: bytes, arrived_ns: int) -> None:
+        assert self.trace is not None
+        dequeued = time.monotonic_ns()
+        self._on_state(key, payload)
+        s = self.state
+        if s is not None and s.q == self.q:
+            mark, i = self.trace.mark, self.robot
+            mark("state_cb", i, s.q, s.k, arrived_ns)
+            mark("state_deq", i, s.q, s.k, dequeued)
+            mark("state_ok", i, s.q, s.k)
 
     def _on_tick(self, key: str, payload: bytes) -> None:
         try:
@@ -431,26 +448,32 @@ class Agent:
         c = self.controller
         assert c is not None
         t0 = time.perf_counter()
+        trace = self.trace
+        if trace is not None:
+            trace.mark("solve_begin", self.robot, self.q, k)
         self._take_plans(k)
         decision = decide(c, self.own, k, self.delay, x, rho, self.used, self.limits.samples)
+        if trace is not None:
+            trace.mark("solve_end", self.robot, self.q, k)
         self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
-        self.cmd_pub.put(
-            encode_cmd(
-                self.robot,
-                self.q,
-                k,
-                decision.u,
-                solve_ms=solve_ms,
-                residual=0.0 if result is None else result.terminal_residual,
-                status=decision.status,
-                stale=stale,
-                rejected=self.rejections.take(),
-                predicted=predicted,
-            )
+        cmd = encode_cmd(
+            self.robot,
+            self.q,
+            k,
+            decision.u,
+            solve_ms=solve_ms,
+            residual=0.0 if result is None else result.terminal_residual,
+            status=decision.status,
+            stale=stale,
+            rejected=self.rejections.take(),
+            predicted=predicted,
         )
+        if trace is not None:
+            trace.mark("cmd_put", self.robot, self.q, k)
+        self.cmd_pub.put(cmd)
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
         self.solve_s += solve_ms / 1e3
@@ -572,7 +595,8 @@ def run_agent(opts: AgentOptions) -> int:
     # lockstep for about N × 0.3 s / cores (several seconds at N = 50 on two cores).
     import scipy.optimize  # noqa: F401
 
-    events = EventQueue()
+    trace = trace_from_env(f"agent{robot + 1}")
+    events = EventQueue(stamped=trace is not None)
     conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
     conf.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
@@ -594,6 +618,7 @@ def run_agent(opts: AgentOptions) -> int:
             plan_timeout=opts.plan_timeout,
             memory_timeout=opts.memory_timeout,
             relay=opts.relay,
+            trace=trace,
         )
         state_key = keys.radio_state(robot) if opts.relay else keys.state(robot)
         subs = [
@@ -629,6 +654,8 @@ def run_agent(opts: AgentOptions) -> int:
             token.undeclare()
             for entity in [*subs, agent.cmd_pub, agent.plan_pub]:
                 entity.undeclare()
+            if trace is not None:
+                trace.write()
         log.info(
             "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
             robot + 1,

@@ -1,96 +1,311 @@
-"""The networked run against the in-process one (`python -m benchmarks.fleet`).
+"""Where a networked sample's time goes, against Zenoh's floor (`python -m benchmarks.fleet`).
 
-Runs `python -m orchestrator launch --robots 5` (lane change, ILDMPC, the scenario's 10
-learning iterations after its initial runs) and `python -m orchestrator simulate` of the
-same run, each as a fresh process timed from the outside (start-up included), and
-reports:
+In one run, on this machine, with its load average before and after:
 
-- the wall time of both (and `launch`'s own `wall_s`, router open → last iteration stored);
-- the lockstep sample period, median and p99: from the first state of sample k to the
-  last state of sample k+1 reaching the orchestrator — one whole round of states out,
-  solves, plans and commands, and the plant's step;
-- the largest relative difference of Φ per iteration between the two (0 means bit for bit).
+1. **the floor**: a 200-byte round trip Python client → router → client → router → client
+   (benchmarks/floor.py), p50/p99;
+2. **the breakdown** of a 5-robot lockstep sample (`launch --robots 5 --iterations 2`,
+   lane change, ILDMPC) from the opt-in timestamps of fleetlink/trace.py (`ILDMPC_TRACE`):
+   per sample k, the path that decided it — the plant's states out, the state of the robot
+   whose command reached the plant last, its queue hop, decode and authentication, the wait
+   for its neighbours' plans, its solve, encoding and publishing plan and command, the
+   command's delivery, the plant's queue hop and decode, the plant's step until the states
+   of k+1 go out. The segments add up to the sample period exactly; p50/p99 of each. Then
+   the same with `--relay`, for the relay's slot close;
+3. **launch vs simulate** at defaults (`--robots 5`, the scenario's 10 learning iterations
+   after its initial runs), untraced: both `wall_s`, their ratio, the lockstep sample
+   p50/p99 (summary.json: first state of k → every state of k+1 at the orchestrator) and
+   its ratio to the floor, and Φ per iteration against simulate (0: bit for bit);
+4. **start-up** to the first sample (`first_sample_s`: `Fleet.run()` called → the first
+   state of sample 0 at the orchestrator) for 5 and more robots (`--robots-list`), the cost
+   per further robot, and each run's per-robot sample cost (sample p50 / N).
 
-Writes benchmarks/fleet_results.json. Run from the repository root on a quiet machine.
+Writes benchmarks/fleet_results.json and fleet_results.md. Run from the repository root;
+`--tree DIR` runs another checkout's code (e.g. a `git worktree` of an older commit) with
+this file's method, for before/after in one sitting.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
+import os
+import platform
 import subprocess
 import sys
 import tempfile
 import time
+from collections import defaultdict
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from benchmarks import floor
+from fleetlink.trace import ENV, read_traces
+
 ROOT = Path(__file__).resolve().parents[1]
 
+# The critical path of one sample, mark to mark (fleetlink/trace.py).
+SEGMENTS = (
+    ("state delivery", "states_out", "state_cb"),
+    ("agent queue hop", "state_cb", "state_deq"),
+    ("state decode and authentication", "state_deq", "state_ok"),
+    ("waiting for neighbours' plans", "state_ok", "solve_begin"),
+    ("solve", "solve_begin", "solve_end"),
+    ("plan and command encode and publish", "solve_end", "cmd_put"),
+    ("command delivery", "cmd_put", "cmd_cb"),
+    ("plant queue hop, decode and authentication", "cmd_cb", "cmd_ok"),
+    ("plant's step and state encode", "cmd_ok", "states_out+1"),
+)
 
-def timed(argv: list[str]) -> float:
+
+def stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p99": float("nan"), "count": 0}
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p99": float(np.percentile(values, 99)),
+        "mean": float(np.mean(values)),
+        "count": len(values),
+    }
+
+
+def orchestrator(tree: Path, *argv: str, env: dict[str, str] | None = None) -> float:
+    """Run `python -m orchestrator …` in `tree`; its process wall time in s."""
     start = time.perf_counter()
-    subprocess.run(argv, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, "-m", "orchestrator", *argv],
+        cwd=tree,
+        check=True,
+        stdout=subprocess.DEVNULL,
+        env={**os.environ, **(env or {})},
+        timeout=1800,
+    )
     return time.perf_counter() - start
 
 
-def one_round(robots: int, extra: list[str]) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory() as tmp:
-        net, sim = Path(tmp) / "launch", Path(tmp) / "simulate"
-        base = [sys.executable, "-m", "orchestrator"]
-        launch_s = timed([*base, "launch", "--robots", str(robots), "--out", str(net), *extra])
-        simulate_s = timed([*base, "simulate", "--robots", str(robots), "--out", str(sim), *extra])
-        a = json.loads((net / "summary.json").read_text())
-        b = json.loads((sim / "summary.json").read_text())
+def summary(out: Path) -> dict[str, Any]:
+    return json.loads((out / "summary.json").read_text())
+
+
+def breakdown(records: list[tuple[str, int, int, int, int]], n: int) -> dict[str, Any]:
+    """Per sample, the segments of the path through the robot whose command came last."""
+    at: dict[tuple[str, int, int, int], int] = {}
+    for name, robot, q, k, t in records:
+        at.setdefault((name, robot, q, k), t)  # the first mark of a kind counts
+    samples = sorted({(q, k) for name, _, q, k, _ in records if name == "states_out"})
+    segments: dict[str, list[float]] = defaultdict(list)
+    periods: list[float] = []
+    for q, k in samples:
+        nxt = at.get(("states_out", -1, q, k + 1))
+        oks = [(at[("cmd_ok", i, q, k)], i) for i in range(n) if ("cmd_ok", i, q, k) in at]
+        if nxt is None or len(oks) < n:
+            continue
+        last = max(oks)[1]
+
+        def t(mark: str, q: int = q, k: int = k, last: int = last) -> int | None:
+            if mark == "states_out":
+                return at.get(("states_out", -1, q, k))
+            if mark == "states_out+1":
+                return at.get(("states_out", -1, q, k + 1))
+            return at.get((mark, last, q, k))
+
+        marks = {m: t(m) for seg in SEGMENTS for m in seg[1:]}
+        if any(v is None for v in marks.values()):
+            continue
+        for name, a, b in SEGMENTS:
+            segments[name].append((marks[b] - marks[a]) / 1e6)
+        periods.append((nxt - at[("states_out", -1, q, k)]) / 1e6)
+    return {
+        "samples": len(periods),
+        "period_ms": stats(periods),
+        "segments_ms": {name: stats(segments[name]) for name, _, _ in SEGMENTS},
+    }
+
+
+def relay_close(records: list[tuple[str, int, int, int, int]]) -> dict[str, float]:
+    begin = {(q, k): t for name, _, q, k, t in records if name == "relay_begin"}
+    ends = [(t - begin[(q, k)]) / 1e6 for n, _, q, k, t in records if n == "relay_end"]
+    return stats(ends)
+
+
+def traced_run(tree: Path, tmp: Path, name: str, n: int, extra: list[str]) -> dict[str, Any]:
+    traces, out = tmp / f"{name}-trace", tmp / name
+    argv = ["launch", "--robots", str(n), "--no-dashboard", "--out", str(out), *extra]
+    orchestrator(tree, *argv, env={ENV: str(traces)})
+    records = read_traces(traces)
+    s = summary(out)
+    result = breakdown(records, n)
+    result["summary_sample_ms"] = {"p50": s["sample_ms_p50"], "p99": s["sample_ms_p99"]}
+    if "--relay" in extra:
+        result["relay_close_ms"] = relay_close(records)
+    return result
+
+
+def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
+    net, sim = tmp / "launch", tmp / "simulate"
+    launch_process_s = orchestrator(
+        tree, "launch", "--robots", str(n), "--no-dashboard", "--out", str(net)
+    )
+    simulate_process_s = orchestrator(tree, "simulate", "--robots", str(n), "--out", str(sim))
+    a, b = summary(net), summary(sim)
     phi_a = [it["phi"] for it in a["iterations"]]
     phi_b = [it["phi"] for it in b["iterations"]]
     diff = max(abs(x - y) / max(abs(x), abs(y), 1e-300) for x, y in zip(phi_a, phi_b, strict=True))
     return {
-        "launch_process_s": launch_s,
         "launch_wall_s": a["wall_s"],
-        "simulate_process_s": simulate_s,
         "simulate_wall_s": b["wall_s"],
+        "launch_over_simulate": a["wall_s"] / b["wall_s"],
+        "launch_process_s": launch_process_s,
+        "simulate_process_s": simulate_process_s,
+        "startup_s": a.get("startup_s"),
+        "first_sample_s": a.get("first_sample_s"),
         "sample_ms_p50": a["sample_ms_p50"],
         "sample_ms_p99": a["sample_ms_p99"],
         "iterations": len(phi_a),
-        "same_iterations": len(phi_a) == len(phi_b),
         "phi_max_relative_difference": diff,
     }
 
 
+def startup(tree: Path, tmp: Path, robots: list[int]) -> dict[str, Any]:
+    rows = []
+    for n in robots:
+        out = tmp / f"startup-{n}"
+        process_s = orchestrator(
+            tree,
+            *("launch", "--robots", str(n), "--no-dashboard", "--out", str(out)),
+            *("--iterations", "1", "--samples", "30", "--controller", "dmpc"),
+        )
+        s = summary(out)
+        first = s.get("first_sample_s", s.get("startup_s"))
+        rows.append(
+            {
+                "robots": n,
+                "first_sample_s": first,
+                "startup_s": s.get("startup_s"),
+                "process_s": process_s,
+                "sample_ms_p50": s["sample_ms_p50"],
+                "sample_ms_p99": s["sample_ms_p99"],
+                "sample_ms_p50_per_robot": s["sample_ms_p50"] / n,
+            }
+        )
+    base = rows[0]
+    for row in rows[1:]:
+        row["s_per_further_robot"] = (row["first_sample_s"] - base["first_sample_s"]) / (
+            row["robots"] - base["robots"]
+        )
+        row["per_robot_sample_cost_vs_first"] = (
+            row["sample_ms_p50_per_robot"] / base["sample_ms_p50_per_robot"]
+        )
+    return {"rows": rows}
+
+
+def markdown(result: dict[str, Any]) -> str:
+    f, lines = result["floor"], []
+    lines += [
+        f"# benchmarks/fleet: {result['when']} on {result['machine']}",
+        "",
+        f"Tree: `{result['tree']}` ({result['commit']}). Load average before "
+        f"{result['load_before']}, after {result['load_after']} ({os.cpu_count()} cores).",
+        "",
+        f"Floor (200 B, client → router → client → router → client): p50 {f['p50_ms']:.3f} ms, "
+        f"p99 {f['p99_ms']:.3f} ms.",
+        "",
+    ]
+    for title, key in (("5 robots, lockstep", "lockstep"), ("5 robots, --relay", "relay")):
+        b = result.get(key)
+        if b is None:
+            continue
+        p = b["period_ms"]
+        lines += [
+            f"## Breakdown: {title} ({b['samples']} samples, traced)",
+            "",
+            "| segment | p50 ms | p99 ms |",
+            "|---|---|---|",
+        ]
+        for name, s in b["segments_ms"].items():
+            lines.append(f"| {name} | {s['p50']:.3f} | {s['p99']:.3f} |")
+        lines.append(
+            f"| **sample period (plant's states out → out)** | {p['p50']:.3f} | {p['p99']:.3f} |"
+        )
+        if "relay_close_ms" in b:
+            r = b["relay_close_ms"]
+            lines.append(
+                f"| (the relay's slot close, within the step) | {r['p50']:.3f} | {r['p99']:.3f} |"
+            )
+        lines.append("")
+    d = result["defaults"]
+    lines += [
+        "## launch --robots 5 at defaults, untraced",
+        "",
+        f"- wall_s: launch {d['launch_wall_s']:.2f} s, simulate {d['simulate_wall_s']:.2f} s: "
+        f"**{d['launch_over_simulate']:.2f}×** (goal ≤ 2×, and ≤ 6 s)",
+        f"- lockstep sample p50 {d['sample_ms_p50']:.3f} ms = **{result['ratios']['p50']:.1f}×** "
+        f"the floor (goal ≤ 4×); p99 {d['sample_ms_p99']:.3f} ms = "
+        f"**{result['ratios']['p99']:.1f}×** (goal ≤ 12×)",
+        f"- Φ max relative difference to simulate: {d['phi_max_relative_difference']:.1e} "
+        f"over {d['iterations']} iterations",
+        "",
+        "## Start-up to the first sample (DMPC, 30 samples, 1 iteration)",
+        "",
+        "| robots | first sample s | per further robot s | sample p50 ms | per robot ms "
+        "| vs first |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in result["startup"]["rows"]:
+        lines.append(
+            f"| {row['robots']} | {row['first_sample_s']:.2f} | "
+            f"{row.get('s_per_further_robot', float('nan')):.3f} | {row['sample_ms_p50']:.2f} | "
+            f"{row['sample_ms_p50_per_robot']:.3f} | "
+            f"{row.get('per_robot_sample_cost_vs_first', 1.0):.2f}× |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.fleet", description=__doc__)
-    parser.add_argument("--robots", type=int, default=5)
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "fleet_results.json")
-    parser.add_argument("extra", nargs="*", help="more options for both commands")
+    parser.add_argument("--tree", type=Path, default=ROOT, help="the checkout whose code runs")
+    parser.add_argument("--robots-list", default="5,10,20", help="start-up runs (first: base)")
+    parser.add_argument("--floor-count", type=int, default=2000)
+    parser.add_argument("--no-trace", action="store_true", help="a tree without fleetlink/trace")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "fleet_results")
     args = parser.parse_args(argv)
-    rounds = [one_round(args.robots, args.extra) for _ in range(args.repeat)]
-    keys = [k for k in rounds[0] if isinstance(rounds[0][k], float)]
-    result = {
-        "robots": args.robots,
-        "repeat": args.repeat,
-        "median": {k: statistics.median(r[k] for r in rounds) for k in keys},
-        "rounds": rounds,
+    tree = args.tree.resolve()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True, text=True
+    ).stdout.strip()
+    result: dict[str, Any] = {
+        "when": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
+        "tree": str(tree),
+        "commit": commit,
+        "load_before": [round(x, 2) for x in os.getloadavg()],
     }
-    args.json.write_text(json.dumps(result, indent=2) + "\n")
-    med = result["median"]
-    print(f"{args.robots} robots, {rounds[0]['iterations']} iterations, median of {args.repeat}:")
-    print(
-        f"  launch    {med['launch_process_s']:6.2f} s (process), {med['launch_wall_s']:6.2f} s run"
-    )
-    print(
-        f"  simulate  {med['simulate_process_s']:6.2f} s (process), "
-        f"{med['simulate_wall_s']:6.2f} s run"
-    )
-    print(
-        f"  lockstep sample  p50 {med['sample_ms_p50']:.2f} ms  p99 {med['sample_ms_p99']:.2f} ms"
-    )
-    print(
-        f"  Φ max relative difference {max(r['phi_max_relative_difference'] for r in rounds):.1e}"
-    )
-    print(f"written: {args.json}")
+    result["floor"] = floor.measure(args.floor_count)
+    print(f"floor p50 {result['floor']['p50_ms']:.3f} ms p99 {result['floor']['p99_ms']:.3f} ms")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        if not args.no_trace:
+            result["lockstep"] = traced_run(tree, tmp, "lockstep", 5, ["--iterations", "2"])
+            print("lockstep breakdown:", json.dumps(result["lockstep"]["period_ms"]))
+            result["relay"] = traced_run(tree, tmp, "relay", 5, ["--iterations", "1", "--relay"])
+        result["defaults"] = launch_vs_simulate(tree, tmp, 5)
+        print("defaults:", json.dumps(result["defaults"]))
+        robots = [int(x) for x in args.robots_list.split(",")]
+        result["startup"] = startup(tree, tmp, robots)
+    d, fl = result["defaults"], result["floor"]
+    result["ratios"] = {
+        "p50": d["sample_ms_p50"] / fl["p50_ms"],
+        "p99": d["sample_ms_p99"] / fl["p99_ms"],
+        "launch_over_simulate": d["launch_over_simulate"],
+    }
+    result["load_after"] = [round(x, 2) for x in os.getloadavg()]
+    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    text = markdown(result)
+    args.out.with_suffix(".md").write_text(text)
+    print(text)
     return 0
 
 

@@ -167,15 +167,24 @@ def zenoh_config(
 class EventQueue:
     """The one queue a process's main thread waits on; Zenoh callbacks only put here."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, stamped: bool = False) -> None:
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.stamped = stamped  # samples carry their arrival time (fleetlink/trace.py)
 
     def put(self, *event: Any) -> None:
         self._q.put(event)
 
     def sample_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
-        """A subscriber callback: enqueue (tag, *extra, key, payload bytes)."""
+        """A subscriber callback: enqueue (tag, *extra, key, payload bytes), and when
+        stamped the callback's monotonic time in ns after them."""
         put = self._q.put
+        if self.stamped:
+            now = time.monotonic_ns
+
+            def on_stamped(sample: zenoh.Sample) -> None:
+                put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes(), now()))
+
+            return on_stamped
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))

@@ -276,6 +276,8 @@ class Fleet:
         self._phase = "start-up"
         self._sample_ms: list[float] = []
         self.startup_s: float | None = None  # run() called → plant up and every agent joined
+        self.first_sample_s: float | None = None  # run() called → the first state of sample 0
+        self._started = 0.0
         self._running: tuple[IterationSpec, _Collector] | None = None
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
@@ -296,7 +298,7 @@ class Fleet:
         previous: Sequence[Iteration] = (),
     ) -> RunResult:
         """Run the schedule from after `previous` (finished iterations, for a resume)."""
-        start = time.perf_counter()
+        start = self._started = time.perf_counter()
         cfg = self.config
         self._on_event = on_event
         result = RunResult(self.scenario, cfg.controller, list(previous))
@@ -670,6 +672,8 @@ class Fleet:
                         states_at[k] += 1
                         if states_at[k] == 1:
                             first_at[k] = time.perf_counter()
+                            if self.first_sample_s is None:
+                                self.first_sample_s = first_at[k] - self._started
                             self._sample = k
                             self._inject(q, k)
                         if states_at[k] == n and k > 0:

@@ -370,6 +370,7 @@ def run_launch(launch: LaunchConfig) -> int:
         endpoint=fleet.endpoint,
         samples=scenario.samples,
         startup_s=fleet.startup_s,
+        first_sample_s=fleet.first_sample_s,
         sample_ms_p50=percentile(fleet.sample_ms, 50),
         sample_ms_p99=percentile(fleet.sample_ms, 99),
         messages_rejected={

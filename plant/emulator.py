@@ -39,6 +39,7 @@ from fleetlink.session import (
     run_main,
     zenoh_config,
 )
+from fleetlink.trace import Trace, trace_from_env
 from ildmpc.model import Plant
 from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
@@ -80,8 +81,10 @@ class PlantEmulator:
         cmd_timeout: float,
         realtime: bool,
         radio: RadioConfig | None,
+        trace: Trace | None = None,
     ) -> None:
         self.scenario = scenario
+        self.trace = trace
         self.keys = keys
         self.delays = planned_delays(radio, scenario, realtime=realtime)
         self.limits = Limits.of(scenario, self.delays)
@@ -146,7 +149,7 @@ class PlantEmulator:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "cmd":
-            self._on_cmd(event[1], event[2])
+            self._on_cmd(event[1], event[2], event[3] if len(event) > 3 else None)
         elif tag == "plan":
             self._on_plan(event[1], event[2])
         elif tag == "control":
@@ -174,7 +177,7 @@ class PlantEmulator:
             log.info("control: %s (%s)", msg.command, msg.reason)
             self.done = True
 
-    def _on_cmd(self, key: str, payload: bytes) -> None:
+    def _on_cmd(self, key: str, payload: bytes, arrived_ns: int | None = None) -> None:
         robot = None
         try:
             robot = self.keys.robot_of(key, self.n)
@@ -188,6 +191,9 @@ class PlantEmulator:
             return
         self.got[robot] = True
         self.count += 1
+        if self.trace is not None and arrived_ns is not None:
+            self.trace.mark("cmd_cb", robot, msg.q, msg.k, arrived_ns)
+            self.trace.mark("cmd_ok", robot, msg.q, msg.k)
         if self.relay is None:
             self.inputs[robot] = msg.u
             if self.count == self.n and not self.realtime:
@@ -276,9 +282,13 @@ class PlantEmulator:
         """The slot's wait is over: deliver what is due, then step (or, after slot −1,
         publish the states of sample 0)."""
         if self.relay is not None:
+            if self.trace is not None:
+                self.trace.mark("relay_begin", -1, self.q, self.k)
             # After the last slot no one decides again: its plans would only reach agents
             # that have moved on to the next iteration (and count them as stale).
             self.relay.close(self._now(), plans=self.k < self.samples - 1)
+            if self.trace is not None:
+                self.trace.mark("relay_end", -1, self.q, self.k)
             if self.k < 0:
                 self.k = 0
                 self.t0 = time.monotonic()
@@ -288,6 +298,8 @@ class PlantEmulator:
 
     def _publish_states(self) -> None:
         q, k, relay = self.q, self.k, self.relay
+        if self.trace is not None:
+            self.trace.mark("states_out", -1, q, k)
         x, rho = self.plant.x, self.plant.rho
         payloads = []
         for i, pub in enumerate(self.state_pubs):
@@ -323,6 +335,8 @@ class PlantEmulator:
     def _step(self) -> None:
         """Apply every command for sample k (holding missing ones) and publish k+1."""
         relay = self.relay
+        if self.trace is not None:
+            self.trace.mark("step", -1, self.q, self.k)
         for i in range(self.n):
             if relay is None:
                 self.held[i] = not self.got[i]
@@ -404,7 +418,8 @@ def serve(args: argparse.Namespace) -> int:
 
 def run_plant(opts: PlantOptions) -> int:
     scenario, keys, radio = opts.scenario, opts.keys, opts.radio
-    events = EventQueue()
+    trace = trace_from_env("plant")
+    events = EventQueue(stamped=trace is not None)
     conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
     try:
         session = zenoh.open(conf)
@@ -419,6 +434,7 @@ def run_plant(opts: PlantOptions) -> int:
             cmd_timeout=opts.cmd_timeout,
             realtime=opts.realtime,
             radio=radio,
+            trace=trace,
         )
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
@@ -442,6 +458,8 @@ def run_plant(opts: PlantOptions) -> int:
             token.undeclare()
             for entity in [*subs, *emulator.publishers]:
                 entity.undeclare()
+            if trace is not None:
+                trace.write()
         if emulator.relay is not None and emulator.relay.medium.config.active:
             log.info("radio: %s", emulator.relay.medium.totals)
         if emulator.rejections.total:
