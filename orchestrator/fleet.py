@@ -50,6 +50,7 @@ from fleetlink.session import (
     free_endpoint,
     zenoh_config,
 )
+from fleetlink.zygote import ForkedProcess, ZygoteClient, ZygoteError
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -85,6 +86,10 @@ log = logging.getLogger("orchestrator.fleet")
 _BLOCK = zenoh.CongestionControl.BLOCK
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+# What the zygote imports once for every child, and the module whose main each runs.
+_ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
+_MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
 
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
@@ -141,13 +146,14 @@ class FleetConfig:
     faults: tuple[Fault, ...] = ()
     remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
+    zygote: bool = True  # fork the children from one that imported them (fleetlink/zygote)
 
 
 @dataclass
 class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
-    proc: subprocess.Popen | None  # None: a remote agent, not ours to start or kill
+    proc: subprocess.Popen | ForkedProcess | None  # None: a remote agent, not ours to start
     robot: int | None = None  # 0-based, for an agent
     generation: int = 0  # 0: the first process of this role; n: its n-th replacement
     state: str = STARTING
@@ -285,6 +291,7 @@ class Fleet:
         # robot → the fault sent to its agent, and when
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
+        self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
 
     # ------------------------------------------------------------------ the run
@@ -303,6 +310,8 @@ class Fleet:
         self._on_event = on_event
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
+            if cfg.zygote:  # its imports overlap with the router's opening
+                self._zygote = ZygoteClient(_ZYGOTE_PRELOAD, self._child_env())
             self._open()
             on_ready(self.endpoint)
             self._spawn()
@@ -424,9 +433,19 @@ class Fleet:
         child.generation = generation
         return child
 
+    def _child_env(self) -> dict[str, str]:
+        return {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
-        """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
-        env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+        """Start a child with the run key on a pipe it inherits (`--key-fd`): forked by the
+        zygote, or a fresh interpreter without one."""
+        if self._zygote is not None:
+            try:
+                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], format_key(self.key))
+            except ZygoteError as exc:
+                raise FleetFailure(f"cannot start {name}: {exc}") from None
+            return self._started_child(name, token, proc, robot)
+        env = self._child_env()
         read, write = os.pipe()
         try:
             os.write(write, format_key(self.key))  # far below a pipe's capacity
@@ -443,6 +462,15 @@ class Fleet:
             os.close(read)
             if write >= 0:
                 os.close(write)
+        return self._started_child(name, token, proc, robot)
+
+    def _started_child(
+        self,
+        name: str,
+        token: str,
+        proc: subprocess.Popen | ForkedProcess,
+        robot: int | None,
+    ) -> Child:
         child = Child(name, token, proc, robot)
         threading.Thread(
             target=self._watch, args=(child,), name=f"watch {name}", daemon=True
@@ -783,6 +811,9 @@ class Fleet:
                     encode_control(0, ABORT, reason="orchestrator stopping", auth=self.auth)
                 )
         _reap(everyone)
+        if self._zygote is not None:
+            self._zygote.close()
+            self._zygote = None
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()

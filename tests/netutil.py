@@ -105,6 +105,25 @@ def group_members(pgid: int) -> list[int]:
     return members
 
 
+def fleet_processes(orchestrator_pid: int) -> list[tuple[int, str]]:
+    """(pid, name) of the plant and agents of a launch: "plant", "agent 3". Forked by the
+    launch's zygote (fleetlink/zygote.py) they are named by their /proc comm; started as
+    fresh interpreters (no zygote), by their command line."""
+    found = []
+    for pid, cmd in children_of(orchestrator_pid):
+        if "-m fleetlink.zygote" in cmd:
+            for child, _ in children_of(pid):
+                try:
+                    found.append((child, Path(f"/proc/{child}/comm").read_text().strip()))
+                except OSError:
+                    continue
+        elif "-m agents " in cmd:
+            found.append((pid, "agent " + cmd.split("--robot ")[1].split()[0]))
+        elif "-m plant " in cmd:
+            found.append((pid, "plant"))
+    return found
+
+
 def children_of(pid: int) -> list[tuple[int, str]]:
     """(pid, command line) of the live children of `pid`."""
     found = []

@@ -18,7 +18,7 @@ import pytest
 from netutil import (
     REPO,
     alive,
-    children_of,
+    fleet_processes,
     group_members,
     launch_argv,
     line_starting,
@@ -34,7 +34,7 @@ HUNG_DETECTION_BOUND_S = 2.0  # the issue's bound; the agents' lease is 1 s
 
 
 def agent_pids(orchestrator_pid: int, robot: int) -> list[int]:
-    return [p for p, cmd in children_of(orchestrator_pid) if f"-m agents --robot {robot} " in cmd]
+    return [p for p, name in fleet_processes(orchestrator_pid) if name == f"agent {robot}"]
 
 
 def agent_pid(orchestrator_pid: int, robot: int) -> int:
@@ -158,7 +158,7 @@ def test_a_killed_orchestrator_is_resumed_with_every_finished_iteration_intact(
     argv = launch_argv(out, "--samples", "30", "--iterations", "3", *TIMEOUTS)
     with running_logged(argv, log) as proc:
         line_starting(proc, "  iteration 1")
-        kids = [pid for pid, _ in children_of(proc.pid)]
+        kids = [pid for pid, _ in fleet_processes(proc.pid)]
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=TIMEOUT)
         for _ in range(400):  # bounded: the kernel's parent-death signal takes the children

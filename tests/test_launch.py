@@ -22,7 +22,7 @@ from netutil import (
     REPO,
     alive,
     assert_launch_refuses,
-    children_of,
+    fleet_processes,
     group_members,
     kill_group,
     launch_argv,
@@ -222,9 +222,9 @@ def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Pa
     out = tmp_path / "run"
     with running(launch_argv(out, "--samples", "60", "--max-restarts", "0", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
-        kids = children_of(proc.pid)
+        kids = fleet_processes(proc.pid)
         assert len(kids) == 6  # the plant and five agents
-        (victim,) = [pid for pid, cmd in kids if "-m agents --robot 3 " in cmd]
+        (victim,) = [pid for pid, name in kids if name == "agent 3"]
         os.kill(victim, signal.SIGKILL)
         _, stderr = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == 1, stderr
@@ -238,7 +238,7 @@ def test_a_dead_agent_fails_the_run_and_takes_every_process_with_it(tmp_path: Pa
 def test_a_signal_stops_every_process(tmp_path: Path, sig: signal.Signals, status: int) -> None:
     with running(launch_argv(tmp_path / "run", "--samples", "60", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
-        kids = children_of(proc.pid)
+        kids = fleet_processes(proc.pid)
         os.kill(proc.pid, sig)
         _, stderr = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == status, stderr
@@ -252,7 +252,7 @@ def test_children_die_with_a_killed_orchestrator(tmp_path: Path) -> None:
     kernel's parent-death signal), without the test killing their process group."""
     with running(launch_argv(tmp_path / "run", "--samples", "60", *PATIENT)) as proc:
         read_until(proc, "  iteration 0")
-        kids = [pid for pid, _ in children_of(proc.pid)]
+        kids = [pid for pid, _ in fleet_processes(proc.pid)]
         assert len(kids) == 6
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=TIMEOUT)

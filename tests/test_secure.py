@@ -28,7 +28,7 @@ import zenoh
 from netutil import (
     PATIENT,
     REPO,
-    children_of,
+    fleet_processes,
     group_members,
     kill_group,
     launch_argv,
@@ -486,11 +486,11 @@ def test_a_robot_on_another_host_joins_a_deployment_and_comes_back_after_a_crash
         with running_logged(argv, tmp_path / "stderr") as proc:
             assert line_starting(proc, "router: ").startswith("router: tcp/127.0.0.1:")
             for _ in range(1000):  # bounded: the children start right after that line
-                local = [c for c in children_of(proc.pid) if "-m agents" in c[1]]
+                local = [c for c in fleet_processes(proc.pid) if c[1].startswith("agent ")]
                 if len(local) == 4:
                     break
                 time.sleep(0.01)
-            assert sorted(cmd.split("--robot ")[1].split()[0] for _, cmd in local) == list("1234")
+            assert sorted(name.split()[1] for _, name in local) == list("1234")
             remote.append(subprocess.Popen(robot5, cwd=REPO, start_new_session=True))
             line_starting(proc, "  iteration 0")
             remote[0].kill()  # the host's agent crashes …
