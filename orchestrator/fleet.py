@@ -293,6 +293,8 @@ class Fleet:
         self._nonces: set[bytes] = set()
         self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
+        self._on_up: Callable[[int, int], None] = lambda up, total: None
+        self._on_sample: Callable[[int, int], None] = lambda q, k: None
 
     # ------------------------------------------------------------------ the run
 
@@ -302,12 +304,20 @@ class Fleet:
         on_ready: Callable[[str], None] = lambda endpoint: None,
         on_iteration: Callable[[Iteration], None] = lambda it: None,
         on_event: Callable[[str], None] = lambda text: None,
+        on_up: Callable[[int, int], None] | None = None,
+        on_sample: Callable[[int, int], None] | None = None,
         previous: Sequence[Iteration] = (),
     ) -> RunResult:
-        """Run the schedule from after `previous` (finished iterations, for a resume)."""
+        """Run the schedule from after `previous` (finished iterations, for a resume).
+        `on_up(up, total)`: processes up of those started, while waiting for them;
+        `on_sample(q, k)`: the first state of sample k of iteration q is in."""
         start = self._started = time.perf_counter()
         cfg = self.config
         self._on_event = on_event
+        if on_up is not None:
+            self._on_up = on_up
+        if on_sample is not None:
+            self._on_sample = on_sample
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
             if cfg.zygote:  # its imports overlap with the router's opening
@@ -488,7 +498,9 @@ class Fleet:
         if not waiting:
             return
         deadline = Deadline(self.config.startup_timeout)
+        total = len(self.children)
         while waiting := [c for c in self.children if c.state != UP]:
+            self._on_up(total - len(waiting), total)
             event = self.events.get(deadline.left())
             if event is None:
                 names = ", ".join(c.name for c in waiting)
@@ -497,6 +509,7 @@ class Fleet:
                     "token or no join)"
                 )
             self._common(event)
+        self._on_up(total, total)
         if phase == "start-up":
             self._phase = "running"
             log.info(
@@ -704,6 +717,7 @@ class Fleet:
                                 self.first_sample_s = first_at[k] - self._started
                             self._sample = k
                             self._inject(q, k)
+                            self._on_sample(q, k)
                         if states_at[k] == n and k > 0:
                             self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
                 elif tag == "cmd":

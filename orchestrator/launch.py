@@ -18,6 +18,14 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from fleetlink.options import (
     BadInput,
@@ -263,6 +271,38 @@ def launch_config(args: argparse.Namespace) -> LaunchConfig:
     )
 
 
+class _Progress:
+    """rich progress bars: the processes up at start-up, then the samples of each iteration."""
+
+    def __init__(self, console: Console, samples: int) -> None:
+        self.bars = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+        )
+        self.samples = samples
+        self.startup: TaskID | None = None
+        self.iteration: tuple[int, TaskID] | None = None
+
+    def start(self) -> None:
+        self.bars.start()
+
+    def stop(self) -> None:
+        self.bars.stop()
+
+    def up(self, up: int, total: int) -> None:
+        if self.startup is None:
+            self.startup = self.bars.add_task("start-up: processes up", total=total)
+        self.bars.update(self.startup, completed=up, total=total)
+
+    def sample(self, q: int, k: int) -> None:
+        if self.iteration is None or self.iteration[0] != q:
+            self.iteration = (q, self.bars.add_task(f"iteration {q}", total=self.samples))
+        self.bars.update(self.iteration[1], completed=k)
+
+
 def percentile(values: list[float], p: float) -> float:
     return float(np.percentile(values, p)) if values else float("nan")
 
@@ -288,6 +328,8 @@ def run_launch(launch: LaunchConfig) -> int:
         )
         dash = Dashboard(monitor, console, footer="Ctrl-C stops the run")
     subscription = None
+    # Without the dashboard, on a terminal: how far start-up and each iteration are.
+    bars = _Progress(console, scenario.samples) if dash is None and console.is_terminal else None
 
     def ready(endpoint: str) -> None:
         nonlocal subscription
@@ -339,13 +381,19 @@ def run_launch(launch: LaunchConfig) -> int:
         fleet = Fleet(config, store)
         try:
             try:
+                if bars is not None:
+                    bars.start()
                 result = fleet.run(
                     on_ready=ready,
                     on_iteration=progress,
                     on_event=lambda text: errors.print(f"  {text}"),
+                    on_up=None if bars is None else bars.up,
+                    on_sample=None if bars is None else bars.sample,
                     previous=previous,
                 )
             finally:
+                if bars is not None:
+                    bars.stop()
                 if dash is not None:
                     dash.stop()  # leaves the last frame on the screen
                 if subscription is not None:
