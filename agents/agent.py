@@ -444,7 +444,7 @@ class Agent:
 
     def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
         """Decide at sample k from state (x, ρ) — for k + d with a command delay d — and
-        publish the plan and the command."""
+        publish the command and the plan."""
         c = self.controller
         assert c is not None
         t0 = time.perf_counter()
@@ -455,7 +455,6 @@ class Agent:
         decision = decide(c, self.own, k, self.delay, x, rho, self.used, self.limits.samples)
         if trace is not None:
             trace.mark("solve_end", self.robot, self.q, k)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
@@ -473,7 +472,10 @@ class Agent:
         )
         if trace is not None:
             trace.mark("cmd_put", self.robot, self.q, k)
+        # The command first: the plant waits for every command of k before it steps; the
+        # plan is needed only at k + 1, and travels while the plant steps.
         self.cmd_pub.put(cmd)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
         self.solve_s += solve_ms / 1e3

@@ -8,10 +8,11 @@ In one run, on this machine, with its load average before and after:
    lane change, ILDMPC) from the opt-in timestamps of fleetlink/trace.py (`ILDMPC_TRACE`):
    per sample k, the path that decided it — the plant's states out, the state of the robot
    whose command reached the plant last, its queue hop, decode and authentication, the wait
-   for its neighbours' plans, its solve, encoding and publishing plan and command, the
-   command's delivery, the plant's queue hop and decode, the plant's step until the states
-   of k+1 go out. The segments add up to the sample period exactly; p50/p99 of each. Then
-   the same with `--relay`, for the relay's slot close;
+   for its neighbours' plans, its solve, encoding its command (and, before the plan moved
+   after the command, publishing its plan), the command's delivery, the plant's queue hop
+   and decode, the plant's step until the states of k+1 go out. The segments add up to the
+   sample period exactly; p50/p99 of each. Then the same with `--relay`, for the relay's
+   slot close;
 3. **launch vs simulate** at defaults (`--robots 5`, the scenario's 10 learning iterations
    after its initial runs), untraced: both `wall_s`, their ratio, the lockstep sample
    p50/p99 (summary.json: first state of k → every state of k+1 at the orchestrator) and
@@ -54,7 +55,7 @@ SEGMENTS = (
     ("state decode and authentication", "state_deq", "state_ok"),
     ("waiting for neighbours' plans", "state_ok", "solve_begin"),
     ("solve", "solve_begin", "solve_end"),
-    ("plan and command encode and publish", "solve_end", "cmd_put"),
+    ("command encode", "solve_end", "cmd_put"),
     ("command delivery", "cmd_put", "cmd_cb"),
     ("plant queue hop, decode and authentication", "cmd_cb", "cmd_ok"),
     ("plant's step and state encode", "cmd_ok", "states_out+1"),

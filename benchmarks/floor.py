@@ -45,8 +45,12 @@ def _client(connect: str, role: str, count: int, prefix: str) -> int:
                 pub.put(msg)
             token.undeclare()
         else:
-            ready = session.liveliness().get(f"{prefix}/echo", timeout=10.0)
-            if not any(r.ok is not None for r in ready):
+            for _ in range(60):  # bounded: a loaded machine may start the echo late
+                replies = session.liveliness().get(f"{prefix}/echo", timeout=2.0)
+                if any(r.ok is not None for r in replies):
+                    break
+                time.sleep(0.5)
+            else:
                 print("no echo", file=sys.stderr)
                 return 1
             payload = bytes(PAYLOAD)
@@ -54,7 +58,7 @@ def _client(connect: str, role: str, count: int, prefix: str) -> int:
             for i in range(count + 50):  # the first 50 warm the links up
                 start = time.perf_counter_ns()
                 pub.put(payload)
-                inbox.get(timeout=10.0)
+                inbox.get(timeout=60.0)
                 if i >= 50:
                     times.append((time.perf_counter_ns() - start) / 1e6)
             pub.put(b"stop")
