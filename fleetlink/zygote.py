@@ -25,6 +25,7 @@ stdin closes. `ZygoteClient` is the parent's side; its `ForkedProcess` answers t
 from __future__ import annotations
 
 import ctypes
+import gc
 import importlib
 import json
 import os
@@ -89,6 +90,10 @@ def serve(modules: Sequence[str]) -> int:
     die_with_parent()
     for name in modules:
         importlib.import_module(name)
+    # What the imports made lives for the whole run: out of the collector's sight, a full
+    # collection in a child does not walk it (a p99 pause) nor touch its shared pages.
+    gc.collect()
+    gc.freeze()
     wake_r, wake_w = os.pipe()
     os.set_blocking(wake_w, False)
     signal.set_wakeup_fd(wake_w)

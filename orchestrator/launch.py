@@ -4,6 +4,7 @@ Zenoh, with the orchestrator as their router (orchestrator/fleet.py does the wor
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import re
@@ -379,6 +380,7 @@ def run_launch(launch: LaunchConfig) -> int:
         if radio is not None and config.radio is not None:
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
+        gc.freeze()  # the imports and set-up stay: a full collection need not walk them
         try:
             try:
                 if bars is not None:
