@@ -6,7 +6,7 @@ keeps `(mark, robot, q, k, monotonic ns)` records in memory and writes them to
 the machine, so marks of different processes can be subtracted. Without the variable the
 process has no Trace (None) and each mark point costs one `is not None` test.
 
-Marks (docs/protocol.md §7): the plant's `states_out` (before its first state put of
+Marks: the plant's `states_out` (before its first state put of
 sample k), `cmd_cb` (a command's callback ran), `cmd_ok` (decoded and authenticated),
 `step` (the step starts), `relay_begin`/`relay_end` (the radio relay's slot close); an
 agent's `state_cb`, `state_deq` (its main thread took the event), `state_ok`, `solve_begin`
