@@ -267,11 +267,16 @@ class Agent:
             )
         self.limits = Limits.of(self.scenario, delays)
 
-    def join(self, attempts: int = 3) -> bool:
+    def join(self, timeout: float, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next
-        start). False if no valid reply came."""
+        start): at least `attempts` times, and again until `timeout` seconds have passed (a
+        fleet whose agents all start at once can keep a loaded orchestrator busy for longer
+        than one query's wait). False if no valid reply came."""
         key = self.keys.join(self.robot)
-        for attempt in range(attempts):
+        deadline = time.monotonic() + timeout
+        for attempt in itertools.count():
+            if attempt >= attempts and time.monotonic() >= deadline:
+                break
             nonce = secrets.token_bytes(16)
             replies = self.session.get(
                 key,
@@ -642,7 +647,7 @@ def run_agent(opts: AgentOptions) -> int:
                     f"agent {robot + 1}: no orchestrator of run {keys.run_id} within "
                     f"{opts.join_timeout:g} s (--join-timeout)"
                 )
-            if not agent.join():
+            if not agent.join(opts.join_timeout):
                 raise AgentError(f"agent {robot + 1}: the orchestrator never answered its join")
             while not agent.done:
                 event = events.get(agent.timeout())

@@ -174,11 +174,15 @@ def startup(tree: Path, tmp: Path, robots: list[int]) -> dict[str, Any]:
     rows = []
     for n in robots:
         out = tmp / f"startup-{n}"
-        process_s = orchestrator(
-            tree,
-            *("launch", "--robots", str(n), "--no-dashboard", "--out", str(out)),
-            *("--iterations", "1", "--samples", "30", "--controller", "dmpc"),
-        )
+        try:
+            process_s = orchestrator(
+                tree,
+                *("launch", "--robots", str(n), "--no-dashboard", "--out", str(out)),
+                *("--iterations", "1", "--samples", "30", "--controller", "dmpc"),
+            )
+        except subprocess.CalledProcessError as exc:  # recorded, not hidden
+            rows.append({"robots": n, "failed": f"exit status {exc.returncode}"})
+            continue
         s = summary(out)
         first = s.get("first_sample_s", s.get("startup_s"))
         rows.append(
@@ -192,8 +196,11 @@ def startup(tree: Path, tmp: Path, robots: list[int]) -> dict[str, Any]:
                 "sample_ms_p50_per_robot": s["sample_ms_p50"] / n,
             }
         )
-    base = rows[0]
-    for row in rows[1:]:
+    ok = [row for row in rows if "failed" not in row]
+    if not ok:
+        return {"rows": rows}
+    base = ok[0]
+    for row in ok[1:]:
         row["s_per_further_robot"] = (row["first_sample_s"] - base["first_sample_s"]) / (
             row["robots"] - base["robots"]
         )
@@ -256,6 +263,9 @@ def markdown(result: dict[str, Any]) -> str:
         "|---|---|---|---|---|---|",
     ]
     for row in result["startup"]["rows"]:
+        if "failed" in row:
+            lines.append(f"| {row['robots']} | failed: {row['failed']} | | | | |")
+            continue
         lines.append(
             f"| {row['robots']} | {row['first_sample_s']:.2f} | "
             f"{row.get('s_per_further_robot', float('nan')):.3f} | {row['sample_ms_p50']:.2f} | "
