@@ -88,15 +88,33 @@ def _hwm_kb(pid: int) -> int:
 
 
 def _role(pid: int) -> str | None:
+    """A fleet process's role: by its name when the zygote forked it (fleetlink/zygote.py
+    names it "plant" or "agent <i>"), else by its command line."""
     try:
+        comm = Path(f"/proc/{pid}/comm").read_text().strip()
         cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return None
-    if b"agents" in cmd:
+    if comm.startswith("agent ") or b"agents" in cmd:
         return "agent"
-    if b"plant" in cmd:
+    if comm == "plant" or b"plant" in cmd:
         return "plant"
     return None
+
+
+def _children_of(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(p) for p in f.read().split()]
+    except OSError:
+        return []
+
+
+def _is_zygote(pid: int) -> bool:
+    try:
+        return b"fleetlink.zygote" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 class Poller:
@@ -117,11 +135,13 @@ class Poller:
         self._thread.join()
 
     def _children(self) -> list[int]:
-        try:
-            with open(f"/proc/{self.root}/task/{self.root}/children") as f:
-                return [int(p) for p in f.read().split()]
-        except OSError:
-            return []
+        """The launch's children, and its zygote's (the forked plant and agents)."""
+        found = []
+        for pid in _children_of(self.root):
+            found.append(pid)
+            if _is_zygote(pid):
+                found += _children_of(pid)
+        return found
 
     def _run(self) -> None:
         while not self._stop.is_set():
