@@ -44,6 +44,7 @@ from fleetlink.session import (
     install_signal_handlers,
 )
 from fleetview.dashboard import Dashboard, FleetMonitor
+from fleetview.foxglove import add_foxglove_options, bridge_from_args
 from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
 from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
@@ -196,7 +197,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="seconds without a new state before the run counts as hung",
     )
     add_supervision_options(p)
+    add_foxglove_options(p, launch=True)
     p.set_defaults(run=run)
+
+
+@dataclass(frozen=True)
+class BridgeOptions:
+    """The Foxglove options (fleetview/foxglove.py's `bridge_from_args` reads these names)."""
+
+    foxglove: str | None = None
+    foxglove_linger: float = 0.0
+    foxglove_wait: float = 0.0
+    record: bool = False
 
 
 @dataclass(frozen=True)
@@ -213,6 +225,7 @@ class LaunchConfig:
     secure: bool
     resuming: bool  # orchestrator/resume.py: the store holds this run's first iterations
     options: Mapping[str, Any]  # the launch options as run metadata (resume reads them back)
+    bridge: BridgeOptions = BridgeOptions()
 
     @property
     def scenario(self) -> Scenario:
@@ -269,6 +282,12 @@ def launch_config(args: argparse.Namespace) -> LaunchConfig:
         secure=args.secure,
         resuming=resuming,
         options={} if resuming else launch_options(args),
+        bridge=BridgeOptions(
+            foxglove=getattr(args, "foxglove", None),
+            foxglove_linger=getattr(args, "foxglove_linger", 0.0),
+            foxglove_wait=getattr(args, "foxglove_wait", 0.0),
+            record=getattr(args, "record", False),
+        ),
     )
 
 
@@ -331,15 +350,22 @@ def run_launch(launch: LaunchConfig) -> int:
     subscription = None
     # Without the dashboard, on a terminal: how far start-up and each iteration are.
     bars = _Progress(console, scenario.samples) if dash is None and console.is_terminal else None
+    bridge, bridged = None, None  # the Foxglove bridge (--foxglove, --record) and its feed
 
     def ready(endpoint: str) -> None:
-        nonlocal subscription
+        nonlocal subscription, bridged
         console.print(f"router: {endpoint} (run id {config.run_id})")
         if dash is not None:  # the fleet's own session is open now; the dashboard only listens
             subscription = subscribe(fleet.session, fleet.keys, dash.put)
             dash.start()
+        if bridge is not None:  # it only listens too; it may wait for a viewer before spawning
+            bridged = subscribe(fleet.session, fleet.keys, bridge.put)
+            bridge.tell()
+            bridge.wait_for_client(launch.bridge.foxglove_wait)
 
     def progress(it: Iteration) -> None:
+        if bridge is not None:
+            bridge.iteration_finished(it)
         if dash is not None:
             dash.iteration_finished(it)  # the orchestrator's Φ, authoritative
         else:
@@ -380,6 +406,9 @@ def run_launch(launch: LaunchConfig) -> int:
         if radio is not None and config.radio is not None:
             config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
         fleet = Fleet(config, store)
+        bridge = bridge_from_args(
+            launch.bridge, scenario, run_id=config.run_id, out=out, authoritative=True
+        )
         gc.freeze()  # the imports and set-up stay: a full collection need not walk them
         try:
             try:
@@ -400,6 +429,10 @@ def run_launch(launch: LaunchConfig) -> int:
                     dash.stop()  # leaves the last frame on the screen
                 if subscription is not None:
                     subscription.close()
+                if bridged is not None:
+                    bridged.close()
+                if bridge is not None:
+                    bridge.close()
         except ListenError as exc:
             raise BadInput(f"--listen: {exc}") from None
         except FleetFailure as exc:
