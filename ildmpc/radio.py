@@ -630,6 +630,8 @@ def simulate_radio(
     learners = [RobotLearner(scenario, i) for i in range(n)]
     own = [OwnState(scenario, i) for i in range(n)]
     delays = planned_delays(radio, scenario)
+    for learner, d in zip(learners, delays, strict=True):
+        learner.delay = d
     result = RunResult(scenario, controller)
     schedule = Schedule(scenario, controller, iterations)
     start = time.perf_counter()
@@ -724,8 +726,8 @@ def simulate_radio(
             tr.x[samples], tr.rho[samples] = x_true[samples][i], rho_true[samples][i]
         it = Iteration(q, spec.kind, spec.controller, trs, params=dict(spec.params))
         it.evaluate(scenario)
-        for i, learner in enumerate(learners):
-            learner.remember(it.robot_memory(i))
+        for learner in learners:
+            learner.remember_iteration(it)
         result.iterations.append(it)
     result.converged = schedule.converged(result.iterations)
     result.wall_s = time.perf_counter() - start

@@ -4,12 +4,16 @@ Zenoh, with the orchestrator as their router (orchestrator/fleet.py does the wor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
+import logging
 import math
 import re
 import secrets
+import shutil
 import signal
+import time
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -17,7 +21,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -49,9 +52,8 @@ from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
 from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario
-from ildmpc.summary import DEGRADATION, run_summary
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
-from orchestrator.simulate import add_report_option, finish, phi_table, write_summary
+from orchestrator.simulate import add_report_option, finish, phi_table
 from orchestrator.supervision import (
     add_supervision_options,
     launch_options,
@@ -59,8 +61,11 @@ from orchestrator.supervision import (
     secure_deployment,
     supervision_settings,
 )
-from runstore.store import IterationStore, StoreError, scenario_meta
+from runstore.rundir import RunLock, write_json
+from runstore.store import FILENAME, IterationStore, StoreError, scenario_meta
+from runstore.summary import launch_summary
 
+log = logging.getLogger(__name__)
 _ENDPOINT = re.compile(r"tcp/[^\s:/]+:\d{1,5}|tls/[^\s:/]+:\d{1,5}|tcp/\[[0-9a-fA-F:]+\]:\d{1,5}")
 
 
@@ -323,17 +328,23 @@ class _Progress:
         self.bars.update(self.iteration[1], completed=k)
 
 
-def percentile(values: list[float], p: float) -> float:
-    return float(np.percentile(values, p)) if values else float("nan")
-
-
 def run(args: argparse.Namespace) -> int:
-    return run_launch(launch_config(args))
+    launch = launch_config(args)
+    with RunLock(launch.out, "launch"):  # before anything of the run is written
+        return run_in(launch)
 
 
-def run_launch(launch: LaunchConfig) -> int:
-    """The networked run of a validated configuration."""
+def _without_source_paths(text: str) -> str:
+    """Zenoh's error text without the Rust source locations it carries ("at /…/x.rs:61.")."""
+    return re.sub(r"\s*\bat /\S+\.rs:\d+\.?", "", text).strip()
+
+
+def run_in(launch: LaunchConfig) -> int:
+    """The run of a validated configuration in `launch.out`, whose RunLock the caller holds
+    (`run`, or `resume` with `launch.resuming`: then the store's run continues and its
+    metadata stays as stored)."""
     config, scenario, radio, out = launch.fleet, launch.scenario, launch.radio, launch.out
+    resuming = launch.resuming
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
@@ -371,44 +382,59 @@ def run_launch(launch: LaunchConfig) -> int:
         else:
             console.print(f"  iteration {it.q} ({it.kind}, {it.controller}): Φ = {it.phi:.6f}")
 
-    try:
-        store = IterationStore(out / "memory.sqlite")
-    except StoreError as exc:
-        raise BadInput(str(exc)) from None
-    with store:
-        previous = store.iterations() if launch.resuming else []
-        if len(store) and not launch.resuming:
+    path = out / FILENAME
+    new_store = not path.exists()
+    written: list[Path] = [path] if new_store else []  # what a refused launch takes back
+    with IterationStore(path) as store:
+        if not resuming and (len(store) or store.meta()):
+            hint = (
+                f"resume it (python -m orchestrator resume {out}) or "
+                if store.meta().get("mode") == "launch"
+                else ""
+            )
             raise BadInput(
                 f"{store.path}: already holds {len(store)} iterations of another run; "
-                "choose another --out"
+                f"{hint}choose another --out"
             )
-        choice = launch.choice
-        store.set_meta(
-            **scenario_meta(
-                choice.scenario,
-                robots=scenario.n,
-                nominal=choice.nominal,
-                graph=choice.graph,
-                graph_seed=choice.graph_seed,
-            ),
-            samples=scenario.samples,
-            controller=config.controller,
-            iterations=config.iterations,
-            mode="launch",
-            run_id=config.run_id,
-            seed=None if radio is None else radio.seed,
-            impairments=None if radio is None else radio.as_dict(),
-            **({} if launch.resuming else {"launch_options": dict(launch.options)}),
-        )
+        if not resuming:
+            choice = launch.choice
+            store.set_meta(
+                scenario=scenario.name,
+                **scenario_meta(
+                    choice.scenario,
+                    robots=scenario.n,
+                    nominal=choice.nominal,
+                    graph=choice.graph,
+                    graph_seed=choice.graph_seed,
+                ),
+                samples=scenario.samples,
+                controller=config.controller,
+                iterations=config.iterations,
+                mode="launch",
+                run_id=config.run_id,
+                seed=None if radio is None else radio.seed,
+                impairments=None if radio is None else radio.as_dict(),
+                command_delays=list(config.command_delays) or None,
+                launch_options=dict(launch.options),
+            )
+        previous = store.iterations() if resuming else []
         if launch.secure:
             config, secure = secure_deployment(config, out)
+            written.append(secure.directory)
             console.print(f"secure: credentials and access control in {secure.directory}")
-        if radio is not None and config.radio is not None:
-            config.radio.write_text(json.dumps({"radio": radio.as_dict()}, indent=2) + "\n")
+        if radio is not None and config.radio is not None:  # what the plant's radio reads
+            write_json(config.radio, {"radio": radio.as_dict()})
+            written.append(config.radio)
         fleet = Fleet(config, store)
         bridge = bridge_from_args(
             launch.bridge, scenario, run_id=config.run_id, out=out, authoritative=True
         )
+        started = time.perf_counter()
+        store.begin_session("resume" if resuming else "launch", run_id=config.run_id)
+        store.session_state = lambda: {
+            **_session_state(fleet),
+            "wall_s": time.perf_counter() - started,
+        }
         gc.freeze()  # the imports and set-up stay: a full collection need not walk them
         try:
             try:
@@ -434,45 +460,24 @@ def run_launch(launch: LaunchConfig) -> int:
                 if bridge is not None:
                     bridge.close()
         except ListenError as exc:
-            raise BadInput(f"--listen: {exc}") from None
+            problem = _without_source_paths(str(exc))
+            if new_store:  # nothing ran: leave the directory as it was found
+                store.close()
+                _remove(written)
+            else:
+                _record_outcome(store, f"refused: {problem}")
+            raise BadInput(f"--listen: {problem}") from None
         except FleetFailure as exc:
+            _record_outcome(store, f"failed: {exc}")
             errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
         except Terminated:
+            _record_outcome(store, "terminated (SIGTERM)")
             errors.print("launch: terminated (SIGTERM); every process stopped")
             return 128 + signal.SIGTERM
-    summary = run_summary(
-        scenario=scenario.name,
-        controller=config.controller,
-        robots=scenario.n,
-        mode="launch",
-        iterations=result.iterations,
-        converged=result.converged,
-        wall_s=result.wall_s,
-        run_id=config.run_id,
-        endpoint=fleet.endpoint,
-        samples=scenario.samples,
-        startup_s=fleet.startup_s,
-        first_sample_s=fleet.first_sample_s,
-        sample_ms_p50=percentile(fleet.sample_ms, 50),
-        sample_ms_p99=percentile(fleet.sample_ms, 99),
-        messages_rejected={
-            "orchestrator": fleet.rejections.total,
-            "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
-        },
-        radio=None if radio is None else radio.as_dict(),
-        command_delays=list(config.command_delays) or None,
-        restarts=restart_summary(fleet),
-        messages_lost=int(sum(r.messages_lost for it in result.iterations for r in it.robots)),
-        degradation={
-            name: int(sum(getattr(r, name) for it in result.iterations for r in it.robots))
-            for name in DEGRADATION
-        },
-    )
-    for entry, it in zip(summary["iterations"], result.iterations, strict=True):
-        entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
-        entry["restarts"] = fleet.restarts_in(it.q)
-    path = write_summary(out, summary)
+        store.update_session(outcome="done", wall_s=result.wall_s)
+        summary = launch_summary(store, converged=result.converged)
+    path = write_json(out / "summary.json", summary)
     console.print(phi_table(result.iterations, f"{scenario.name}: {config.controller} (launch)"))
     console.print(
         f"wall time {result.wall_s:.2f} s; lockstep sample p50 "
@@ -482,3 +487,37 @@ def run_launch(launch: LaunchConfig) -> int:
     console.print(f"summary: {path}")
     finish(console, out, make_report=launch.report)
     return EXIT_OK
+
+
+def _session_state(fleet: Fleet) -> dict[str, Any]:
+    """What this session's orchestrator saw besides the iterations (runstore/summary.py)."""
+    return {
+        "run_id": fleet.config.run_id,
+        "endpoint": fleet.endpoint,
+        "startup_s": fleet.startup_s,
+        "first_sample_s": fleet.first_sample_s,
+        "sample_ms": list(fleet.sample_ms),
+        "messages_rejected": fleet.rejections.total,
+        "restarts": restart_summary(fleet),
+    }
+
+
+def _remove(paths: list[Path]) -> None:
+    """Take back what a refused launch wrote (the store with its WAL files, radio.json, the
+    secure directory); the run directory and its lock file stay."""
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+            continue
+        for suffix in ("", "-wal", "-shm", ".committed"):
+            with contextlib.suppress(FileNotFoundError):
+                path.with_name(path.name + suffix).unlink()
+
+
+def _record_outcome(store: IterationStore, outcome: str) -> None:
+    """The session's end in the store, as far as the store can take it: a run that is
+    failing already is not to fail on its record (a full disk, say) instead."""
+    try:
+        store.update_session(outcome=outcome)
+    except StoreError as exc:
+        log.warning("%s", exc)
