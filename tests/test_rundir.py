@@ -39,7 +39,15 @@ TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 SHORT = ["--samples", "20", "--iterations", "1", "--robots", "3"]  # 2 initial runs + 1
 PATIENT = ["--plan-timeout", "30", "--cmd-timeout", "30", "--stall-timeout", "60"]
 # What differs between two runs of one schedule however they went: timings, the router.
-TIMING = {"wall_s", "startup_s", "sample_ms_p50", "sample_ms_p99", "run_id", "endpoint"}
+TIMING = {
+    "wall_s",
+    "startup_s",
+    "first_sample_s",
+    "sample_ms_p50",
+    "sample_ms_p99",
+    "run_id",
+    "endpoint",
+}
 TIMING_PER_ITERATION = {"solve_ms_p50", "solve_ms_p99"}
 
 
