@@ -54,7 +54,6 @@ import time
 import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -852,9 +851,6 @@ def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario
     if graph is not None and not isinstance(graph, str):
         raise StoreError(f"{where}: graph: must be a graph name, got {graph!r}")
     scenario = scale_formation(scenario, robots, graph=graph, seed=int(meta.get("graph_seed", 0)))
-    samples = meta.get("samples", scenario.samples)
-    if isinstance(samples, int) and not isinstance(samples, bool) and samples >= 1:
-        scenario = replace(scenario, samples=samples)  # a run shortened with --samples
     if meta.get("nominal"):
         scenario = scenario.nominal()
     return scenario
