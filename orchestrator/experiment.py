@@ -56,7 +56,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from fleetlink.options import BadInput, scenario_from_args
+from fleetlink.options import BadInput, ScenarioChoice
 from fleetlink.session import Terminated, install_signal_handlers
 from ildmpc.iteration import CONTROLLERS
 from ildmpc.memory import INITIAL, LEARNING
@@ -169,10 +169,8 @@ def load_experiment(path: Path) -> Experiment:
     nominal = data.get("nominal", False)
     if not isinstance(nominal, bool):
         raise _fail(path, "nominal", f"must be true or false, got {nominal!r}")
-    args = argparse.Namespace(
-        scenario=scenario_arg, robots=robots, nominal=nominal, samples=samples, graph=None
-    )
-    scenario = scenario_from_args(args)  # ScenarioError names the scenario file
+    choice = ScenarioChoice(scenario_arg, robots=robots, samples=samples, nominal=nominal)
+    scenario = choice.load()  # ScenarioError names the scenario file
     if iterations is None:
         iterations = scenario.iterations
 
