@@ -24,7 +24,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
-from fleetlink.options import positive_int, scenario_from_args
+from fleetlink.options import BadInput, ScenarioChoice, positive_int
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
 from ildmpc.scenario import Scenario, ScenarioError
@@ -167,15 +167,24 @@ def zenoh_config(
 class EventQueue:
     """The one queue a process's main thread waits on; Zenoh callbacks only put here."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, stamped: bool = False) -> None:
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.stamped = stamped  # samples carry their arrival time (fleetlink/trace.py)
 
     def put(self, *event: Any) -> None:
         self._q.put(event)
 
     def sample_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
-        """A subscriber callback: enqueue (tag, *extra, key, payload bytes)."""
+        """A subscriber callback: enqueue (tag, *extra, key, payload bytes), and when
+        stamped the callback's monotonic time in ns after them."""
         put = self._q.put
+        if self.stamped:
+            now = time.monotonic_ns
+
+            def on_stamped(sample: zenoh.Sample) -> None:
+                put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes(), now()))
+
+            return on_stamped
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))
@@ -284,24 +293,7 @@ def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def child_scenario(args: argparse.Namespace) -> Scenario:
-    return scenario_from_args(args)
-
-
-def child_scenario_argv(args: argparse.Namespace) -> list[str]:
-    """The options that make a child build exactly the orchestrator's scenario."""
-    name = args.scenario
-    if Path(name).exists():  # a file: pass it absolute; a built-in name stays a name
-        name = str(Path(name).resolve())
-    argv = ["--scenario", name]
-    if args.robots is not None:
-        argv += ["--robots", str(args.robots)]
-    if getattr(args, "graph", None) is not None:
-        argv += ["--graph", args.graph, "--graph-seed", str(args.graph_seed)]
-    if args.nominal:
-        argv.append("--nominal")
-    if getattr(args, "samples", None) is not None:
-        argv += ["--samples", str(args.samples)]
-    return argv
+    return ScenarioChoice.of(args).load()
 
 
 def run_main(
@@ -329,7 +321,7 @@ def run_main(
         return EXIT_BAD_INPUT
     try:
         return body(args)
-    except ScenarioError as exc:
+    except (ScenarioError, BadInput) as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (KeyboardInterrupt, Terminated):

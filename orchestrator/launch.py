@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import logging
 import math
@@ -14,14 +15,25 @@ import shutil
 import signal
 import time
 import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from fleetlink.options import (
     BadInput,
+    ScenarioChoice,
     add_scenario_options,
     default_out,
     non_negative_int,
@@ -32,8 +44,6 @@ from fleetlink.session import (
     EXIT_OK,
     Terminated,
     add_zenoh_arguments,
-    child_scenario,
-    child_scenario_argv,
     install_signal_handlers,
 )
 from fleetview.dashboard import Dashboard, FleetMonitor
@@ -46,10 +56,10 @@ from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.simulate import add_report_option, finish, phi_table
 from orchestrator.supervision import (
     add_supervision_options,
-    apply_supervision,
     launch_options,
     restart_summary,
     secure_deployment,
+    supervision_settings,
 )
 from runstore.rundir import RunLock, write_json
 from runstore.store import FILENAME, IterationStore, StoreError, scenario_meta
@@ -196,8 +206,42 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def config_from_args(args: argparse.Namespace) -> FleetConfig:
-    scenario = child_scenario(args)
+@dataclass(frozen=True)
+class BridgeOptions:
+    """The Foxglove options (fleetview/foxglove.py's `bridge_from_args` reads these names)."""
+
+    foxglove: str | None = None
+    foxglove_linger: float = 0.0
+    foxglove_wait: float = 0.0
+    record: bool = False
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """`launch`'s command line, parsed and validated once (`launch_config`): what the rest
+    of the run takes instead of the argparse namespace."""
+
+    choice: ScenarioChoice
+    fleet: FleetConfig
+    radio: RadioConfig | None
+    out: Path
+    dashboard: bool  # wanted (shown only when stdout is a terminal)
+    report: bool
+    secure: bool
+    resuming: bool  # orchestrator/resume.py: the store holds this run's first iterations
+    options: Mapping[str, Any]  # the launch options as run metadata (resume reads them back)
+    bridge: BridgeOptions = BridgeOptions()
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.fleet.scenario
+
+
+def launch_config(args: argparse.Namespace) -> LaunchConfig:
+    """Parse and check every launch option; bad input raises BadInput or ScenarioError
+    before anything is written."""
+    choice = ScenarioChoice.of(args)
+    scenario = choice.load()
     if args.listen is not None and not _ENDPOINT.fullmatch(args.listen):
         raise BadInput(f"--listen: {args.listen!r} is not an endpoint like tcp/127.0.0.1:7447")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
@@ -205,38 +249,89 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     run_id = args.run_id or datetime.now().strftime("%Y%m%d%H%M%S-") + secrets.token_hex(3)
     if not re.fullmatch(r"[A-Za-z0-9_\-]{1,64}", run_id):
         raise BadInput(f"--run-id: {run_id!r} must be 1–64 of A–Z a–z 0–9 _ -")
-    return FleetConfig(
-        scenario=scenario,
-        scenario_argv=child_scenario_argv(args),
-        controller=args.controller,
-        iterations=scenario.iterations if args.iterations is None else args.iterations,
-        run_id=run_id,
-        listen=args.listen,
-        zenoh_config=args.zenoh_config,
-        realtime=args.realtime,
-        relay=args.relay,
-        plan_timeout=args.plan_timeout,
-        cmd_timeout=args.cmd_timeout,
-        startup_timeout=args.startup_timeout,
-        stall_timeout=args.stall_timeout,
-        verbose=args.verbose,
+    radio = radio_from_args(args, scenario)
+    out = args.out or default_out("launch", scenario)
+    realtime = args.realtime
+    fleet = FleetConfig(
+        **{
+            "scenario": scenario,
+            "scenario_argv": tuple(choice.argv()),
+            "controller": args.controller,
+            "iterations": scenario.iterations if args.iterations is None else args.iterations,
+            "run_id": run_id,
+            "listen": args.listen,
+            "zenoh_config": args.zenoh_config,
+            "realtime": realtime,
+            "relay": args.relay or radio is not None,
+            # What the plant's radio reads (written when the run starts), and a record.
+            "radio": None if radio is None else out / "radio.json",
+            "command_delays": ()
+            if radio is None
+            else tuple(planned_delays(radio, scenario, realtime=realtime)),
+            "plan_timeout": args.plan_timeout,
+            "cmd_timeout": args.cmd_timeout,
+            "startup_timeout": args.startup_timeout,
+            "stall_timeout": args.stall_timeout,
+            "verbose": args.verbose,
+            **supervision_settings(args, scenario),
+        }
+    )
+    resuming = bool(getattr(args, "resume", False))
+    return LaunchConfig(
+        choice=choice,
+        fleet=fleet,
+        radio=radio,
+        out=out,
+        dashboard=not args.no_dashboard,
+        report=args.report,
+        secure=args.secure,
+        resuming=resuming,
+        options={} if resuming else launch_options(args),
+        bridge=BridgeOptions(
+            foxglove=getattr(args, "foxglove", None),
+            foxglove_linger=getattr(args, "foxglove_linger", 0.0),
+            foxglove_wait=getattr(args, "foxglove_wait", 0.0),
+            record=getattr(args, "record", False),
+        ),
     )
 
 
-def prepare(args: argparse.Namespace) -> tuple[FleetConfig, RadioConfig | None]:
-    """The run's configuration and radio from the options; bad input raises BadInput
-    before any file is written."""
-    config = config_from_args(args)
-    radio = radio_from_args(args, config.scenario)
-    apply_supervision(args, config)
-    return config, radio
+class _Progress:
+    """rich progress bars: the processes up at start-up, then the samples of each iteration."""
+
+    def __init__(self, console: Console, samples: int) -> None:
+        self.bars = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+        )
+        self.samples = samples
+        self.startup: TaskID | None = None
+        self.iteration: tuple[int, TaskID] | None = None
+
+    def start(self) -> None:
+        self.bars.start()
+
+    def stop(self) -> None:
+        self.bars.stop()
+
+    def up(self, up: int, total: int) -> None:
+        if self.startup is None:
+            self.startup = self.bars.add_task("start-up: processes up", total=total)
+        self.bars.update(self.startup, completed=up, total=total)
+
+    def sample(self, q: int, k: int) -> None:
+        if self.iteration is None or self.iteration[0] != q:
+            self.iteration = (q, self.bars.add_task(f"iteration {q}", total=self.samples))
+        self.bars.update(self.iteration[1], completed=k)
 
 
 def run(args: argparse.Namespace) -> int:
-    config, radio = prepare(args)
-    out = args.out or default_out("launch", config.scenario)
-    with RunLock(out, "launch"):  # before anything of the run is written
-        return run_in(args, config, radio, out)
+    launch = launch_config(args)
+    with RunLock(launch.out, "launch"):  # before anything of the run is written
+        return run_in(launch)
 
 
 def _without_source_paths(text: str) -> str:
@@ -244,19 +339,18 @@ def _without_source_paths(text: str) -> str:
     return re.sub(r"\s*\bat /\S+\.rs:\d+\.?", "", text).strip()
 
 
-def run_in(
-    args: argparse.Namespace, config: FleetConfig, radio: RadioConfig | None, out: Path
-) -> int:
-    """The run in `out`, whose RunLock the caller holds (`run`, or `resume` with
-    `args.resume` set: then the store's run continues and its metadata stays as stored)."""
-    scenario = config.scenario
-    resuming = bool(getattr(args, "resume", False))  # orchestrator/resume.py
+def run_in(launch: LaunchConfig) -> int:
+    """The run of a validated configuration in `launch.out`, whose RunLock the caller holds
+    (`run`, or `resume` with `launch.resuming`: then the store's run continues and its
+    metadata stays as stored)."""
+    config, scenario, radio, out = launch.fleet, launch.scenario, launch.radio, launch.out
+    resuming = launch.resuming
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
     install_signal_handlers()
 
     dash: Dashboard | None = None
-    if console.is_terminal and not args.no_dashboard:
+    if console.is_terminal and launch.dashboard:
         monitor = FleetMonitor(
             scenario,
             run_id=config.run_id,
@@ -265,6 +359,8 @@ def run_in(
         )
         dash = Dashboard(monitor, console, footer="Ctrl-C stops the run")
     subscription = None
+    # Without the dashboard, on a terminal: how far start-up and each iteration are.
+    bars = _Progress(console, scenario.samples) if dash is None and console.is_terminal else None
     bridge, bridged = None, None  # the Foxglove bridge (--foxglove, --record) and its feed
 
     def ready(endpoint: str) -> None:
@@ -276,7 +372,7 @@ def run_in(
         if bridge is not None:  # it only listens too; it may wait for a viewer before spawning
             bridged = subscribe(fleet.session, fleet.keys, bridge.put)
             bridge.tell()
-            bridge.wait_for_client(args.foxglove_wait)
+            bridge.wait_for_client(launch.bridge.foxglove_wait)
 
     def progress(it: Iteration) -> None:
         if bridge is not None:
@@ -300,18 +396,16 @@ def run_in(
                 f"{store.path}: already holds {len(store)} iterations of another run; "
                 f"{hint}choose another --out"
             )
-        if radio is not None:
-            config.relay = True
-            config.command_delays = planned_delays(radio, scenario, realtime=config.realtime)
         if not resuming:
+            choice = launch.choice
             store.set_meta(
                 scenario=scenario.name,
                 **scenario_meta(
-                    args.scenario,
+                    choice.scenario,
                     robots=scenario.n,
-                    nominal=args.nominal,
-                    graph=args.graph,
-                    graph_seed=args.graph_seed,
+                    nominal=choice.nominal,
+                    graph=choice.graph,
+                    graph_seed=choice.graph_seed,
                 ),
                 samples=scenario.samples,
                 controller=config.controller,
@@ -321,33 +415,42 @@ def run_in(
                 seed=None if radio is None else radio.seed,
                 impairments=None if radio is None else radio.as_dict(),
                 command_delays=list(config.command_delays) or None,
-                launch_options=launch_options(args),
+                launch_options=dict(launch.options),
             )
         previous = store.iterations() if resuming else []
-        secure = secure_deployment(args, config, out)
-        if secure is not None:
+        if launch.secure:
+            config, secure = secure_deployment(config, out)
             written.append(secure.directory)
             console.print(f"secure: credentials and access control in {secure.directory}")
-        if radio is not None:  # what the plant's radio reads, and a record
-            config.radio = write_json(out / "radio.json", {"radio": radio.as_dict()})
+        if radio is not None and config.radio is not None:  # what the plant's radio reads
+            write_json(config.radio, {"radio": radio.as_dict()})
             written.append(config.radio)
         fleet = Fleet(config, store)
-        bridge = bridge_from_args(args, scenario, run_id=config.run_id, out=out, authoritative=True)
+        bridge = bridge_from_args(
+            launch.bridge, scenario, run_id=config.run_id, out=out, authoritative=True
+        )
         started = time.perf_counter()
         store.begin_session("resume" if resuming else "launch", run_id=config.run_id)
         store.session_state = lambda: {
             **_session_state(fleet),
             "wall_s": time.perf_counter() - started,
         }
+        gc.freeze()  # the imports and set-up stay: a full collection need not walk them
         try:
             try:
+                if bars is not None:
+                    bars.start()
                 result = fleet.run(
                     on_ready=ready,
                     on_iteration=progress,
                     on_event=lambda text: errors.print(f"  {text}"),
+                    on_up=None if bars is None else bars.up,
+                    on_sample=None if bars is None else bars.sample,
                     previous=previous,
                 )
             finally:
+                if bars is not None:
+                    bars.stop()
                 if dash is not None:
                     dash.stop()  # leaves the last frame on the screen
                 if subscription is not None:
@@ -382,7 +485,7 @@ def run_in(
         f"converged: {result.converged}"
     )
     console.print(f"summary: {path}")
-    finish(console, out, make_report=args.report)
+    finish(console, out, make_report=launch.report)
     return EXIT_OK
 
 
@@ -392,6 +495,7 @@ def _session_state(fleet: Fleet) -> dict[str, Any]:
         "run_id": fleet.config.run_id,
         "endpoint": fleet.endpoint,
         "startup_s": fleet.startup_s,
+        "first_sample_s": fleet.first_sample_s,
         "sample_ms": list(fleet.sample_ms),
         "messages_rejected": fleet.rejections.total,
         "restarts": restart_summary(fleet),
