@@ -25,7 +25,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
-from fleetlink.options import non_negative_int, robot_count, sample_count, scenario_from_args
+from fleetlink.options import BadInput, ScenarioChoice, non_negative_int, robot_count, sample_count
 from fleetlink.signals import Terminated, stop
 from ildmpc import wire
 from ildmpc.formation import GRAPHS
@@ -171,8 +171,9 @@ class EventQueue:
     A stop signal wakes it, and `get` raises Terminated: the main loop stops at its own
     wait, never inside the code the signal interrupted (fleetlink/signals.py)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, stamped: bool = False) -> None:
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.stamped = stamped  # samples carry their arrival time (fleetlink/trace.py)
         stop.wake_on(self)
 
     def wake(self) -> None:
@@ -183,8 +184,16 @@ class EventQueue:
         self._q.put(event)
 
     def sample_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
-        """A subscriber callback: enqueue (tag, *extra, key, payload bytes)."""
+        """A subscriber callback: enqueue (tag, *extra, key, payload bytes), and when
+        stamped the callback's monotonic time in ns after them."""
         put = self._q.put
+        if self.stamped:
+            now = time.monotonic_ns
+
+            def on_stamped(sample: zenoh.Sample) -> None:
+                put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes(), now()))
+
+            return on_stamped
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))
@@ -305,24 +314,7 @@ def add_child_scenario_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def child_scenario(args: argparse.Namespace) -> Scenario:
-    return scenario_from_args(args)
-
-
-def child_scenario_argv(args: argparse.Namespace) -> list[str]:
-    """The options that make a child build exactly the orchestrator's scenario."""
-    name = args.scenario
-    if Path(name).exists():  # a file: pass it absolute; a built-in name stays a name
-        name = str(Path(name).resolve())
-    argv = ["--scenario", name]
-    if args.robots is not None:
-        argv += ["--robots", str(args.robots)]
-    if getattr(args, "graph", None) is not None:
-        argv += ["--graph", args.graph, "--graph-seed", str(args.graph_seed)]
-    if args.nominal:
-        argv.append("--nominal")
-    if getattr(args, "samples", None) is not None:
-        argv += ["--samples", str(args.samples)]
-    return argv
+    return ScenarioChoice.of(args).load()
 
 
 def run_main(
@@ -350,7 +342,7 @@ def run_main(
         return EXIT_BAD_INPUT
     try:
         return body(args)
-    except ScenarioError as exc:
+    except (ScenarioError, BadInput) as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Terminated as exc:

@@ -34,7 +34,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +51,7 @@ from fleetlink.session import (
     zenoh_config,
 )
 from fleetlink.signals import stop
+from fleetlink.zygote import ForkedProcess, ZygoteClient, ZygoteError
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -87,6 +88,10 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
+# What the zygote imports once for every child, and the module whose main each runs.
+_ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
+_MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
+
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
 
@@ -115,16 +120,18 @@ class Fault:
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class FleetConfig:
+    """What the networked run needs, validated (orchestrator/launch.py builds it once)."""
+
     scenario: Scenario
-    scenario_argv: list[str]  # makes a child build exactly `scenario`
+    scenario_argv: tuple[str, ...]  # makes a child build exactly `scenario`
     controller: str
     iterations: int
     run_id: str
     listen: str | None = None  # None: tcp/127.0.0.1:<a free port>
     zenoh_config: Path | None = None  # the router's base config (e.g. deploy/, --secure)
-    child_configs: dict[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
+    child_configs: Mapping[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
@@ -138,16 +145,17 @@ class FleetConfig:
     key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
-    faults: Sequence[Fault] = ()
+    faults: tuple[Fault, ...] = ()
     remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
+    zygote: bool = True  # fork the children from one that imported them (fleetlink/zygote)
 
 
 @dataclass
 class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
-    proc: subprocess.Popen | None  # None: a remote agent, not ours to start or kill
+    proc: subprocess.Popen | ForkedProcess | None  # None: a remote agent, not ours to start
     robot: int | None = None  # 0-based, for an agent
     generation: int = 0  # 0: the first process of this role; n: its n-th replacement
     state: str = STARTING
@@ -277,6 +285,8 @@ class Fleet:
         self._phase = "start-up"
         self._sample_ms: list[float] = []
         self.startup_s: float | None = None  # run() called → plant up and every agent joined
+        self.first_sample_s: float | None = None  # run() called → the first state of sample 0
+        self._started = 0.0
         self._running: tuple[IterationSpec, _Collector] | None = None
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
@@ -284,7 +294,10 @@ class Fleet:
         # robot → the fault sent to its agent, and when
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
+        self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
+        self._on_up: Callable[[int, int], None] = lambda up, total: None
+        self._on_sample: Callable[[int, int], None] = lambda q, k: None
         # q → commands an iteration was closed without, at its deadline (for the summary)
         self.commands_missing: dict[int, int] = {}
 
@@ -296,15 +309,25 @@ class Fleet:
         on_ready: Callable[[str], None] = lambda endpoint: None,
         on_iteration: Callable[[Iteration], None] = lambda it: None,
         on_event: Callable[[str], None] = lambda text: None,
+        on_up: Callable[[int, int], None] | None = None,
+        on_sample: Callable[[int, int], None] | None = None,
         previous: Sequence[Iteration] = (),
     ) -> RunResult:
-        """Run the schedule from after `previous` (finished iterations, for a resume)."""
-        start = time.perf_counter()
+        """Run the schedule from after `previous` (finished iterations, for a resume).
+        `on_up(up, total)`: processes up of those started, while waiting for them;
+        `on_sample(q, k)`: the first state of sample k of iteration q is in."""
+        start = self._started = time.perf_counter()
         cfg = self.config
         self._on_event = on_event
+        if on_up is not None:
+            self._on_up = on_up
+        if on_sample is not None:
+            self._on_sample = on_sample
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
             stop.check()  # a stop signal before the fleet exists: start nothing
+            if cfg.zygote:  # its imports overlap with the router's opening
+                self._zygote = ZygoteClient(_ZYGOTE_PRELOAD, self._child_env())
             self._open()
             on_ready(self.endpoint)
             stop.check()
@@ -428,9 +451,19 @@ class Fleet:
         child.generation = generation
         return child
 
+    def _child_env(self) -> dict[str, str]:
+        return {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
-        """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
-        env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+        """Start a child with the run key on a pipe it inherits (`--key-fd`): forked by the
+        zygote, or a fresh interpreter without one."""
+        if self._zygote is not None:
+            try:
+                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], format_key(self.key))
+            except ZygoteError as exc:
+                raise FleetFailure(f"cannot start {name}: {exc}") from None
+            return self._started_child(name, token, proc, robot)
+        env = self._child_env()
         read, write = os.pipe()
         try:
             os.write(write, format_key(self.key))  # far below a pipe's capacity
@@ -447,6 +480,15 @@ class Fleet:
             os.close(read)
             if write >= 0:
                 os.close(write)
+        return self._started_child(name, token, proc, robot)
+
+    def _started_child(
+        self,
+        name: str,
+        token: str,
+        proc: subprocess.Popen | ForkedProcess,
+        robot: int | None,
+    ) -> Child:
         child = Child(name, token, proc, robot)
         threading.Thread(
             target=self._watch, args=(child,), name=f"watch {name}", daemon=True
@@ -464,7 +506,9 @@ class Fleet:
         if not waiting:
             return
         deadline = Deadline(self.config.startup_timeout)
+        total = len(self.children)
         while waiting := [c for c in self.children if c.state != UP]:
+            self._on_up(total - len(waiting), total)
             event = self.events.get(deadline.left())
             if event is None:
                 names = ", ".join(c.name for c in waiting)
@@ -473,6 +517,7 @@ class Fleet:
                     "token or no join)"
                 )
             self._common(event)
+        self._on_up(total, total)
         if phase == "start-up":
             self._phase = "running"
             log.info(
@@ -684,8 +729,11 @@ class Fleet:
                         states_at[k] += 1
                         if states_at[k] == 1:
                             first_at[k] = time.perf_counter()
+                            if self.first_sample_s is None:
+                                self.first_sample_s = first_at[k] - self._started
                             self._sample = k
                             self._inject(q, k)
+                            self._on_sample(q, k)
                         if states_at[k] == n and k > 0:
                             self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
                 elif tag == "cmd":
@@ -793,6 +841,9 @@ class Fleet:
         # Stopping on a signal: the children stop on theirs too (at their next wait, like
         # this process), also those still starting up, which never saw the abort.
         _reap(everyone, wait_first=not stop.requested)
+        if self._zygote is not None:
+            self._zygote.close()
+            self._zygote = None
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()

@@ -12,7 +12,7 @@ included), and a summary lost to a full disk is rebuilt by `resume`, the same.
 Across sessions: `restarts` are every session's, in order; `messages_rejected.orchestrator`
 their sum; `sample_ms_p50/p99` over every session's samples; `wall_s` the sum of the
 sessions' wall times (a session killed before it ended records none); `run_id`,
-`endpoint` and `startup_s` are the last session's.
+`endpoint`, `startup_s` and `first_sample_s` are the last session's.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
         endpoint=last.get("endpoint"),
         samples=meta["samples"],
         startup_s=last.get("startup_s"),
+        first_sample_s=last.get("first_sample_s"),
         sample_ms_p50=percentile(sample_ms, 50),
         sample_ms_p99=percentile(sample_ms, 99),
         messages_rejected={
