@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from netutil import (
-    children_of,
+    fleet_processes,
     group_members,
     launch_argv,
     line_starting,
@@ -132,7 +132,7 @@ def test_each_stop_signal_stops_the_fleet_and_the_run_resumes(tmp_path: Path, si
     argv = launch_argv(out, "--samples", "20", "--iterations", "2", "--cmd-timeout", "30", *WAITS)
     with running(argv) as proc:
         line_starting(proc, "  iteration 0")
-        kids = children_of(proc.pid)
+        kids = fleet_processes(proc.pid)
         os.kill(proc.pid, sig)
         _, stderr = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == 128 + sig, stderr
@@ -240,7 +240,7 @@ def test_a_paused_plant_reads_the_commands_that_came_meanwhile_before_holding_on
     argv = launch_argv(out, "--samples", "40", "--iterations", "1", "--cmd-timeout", "0.5")
     with running([*argv, *WAITS]) as proc:
         line_starting(proc, "  iteration 0")
-        (plant,) = [pid for pid, cmd in children_of(proc.pid) if " -m plant " in cmd]
+        (plant,) = [pid for pid, name in fleet_processes(proc.pid) if name == "plant"]
         for _ in range(3):  # three pauses, so that at least one falls inside an iteration
             os.kill(plant, signal.SIGSTOP)
             time.sleep(2.0)
