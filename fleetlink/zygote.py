@@ -24,13 +24,21 @@ stdin closes. `ZygoteClient` is the parent's side; its `ForkedProcess` answers t
 
 from __future__ import annotations
 
+import signal
+
+if __name__ == "__main__":
+    # A terminal's Ctrl-C reaches the whole process group: the zygote is not the one to
+    # stop (it ends when the orchestrator closes its stdin), and a KeyboardInterrupt here
+    # was a traceback on the user's screen. Before the imports below, which take seconds.
+    # Its children inherit this until their own stop handlers are installed.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
 import ctypes
 import gc
 import importlib
 import json
 import os
 import selectors
-import signal
 import subprocess
 import sys
 import threading

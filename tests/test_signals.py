@@ -149,6 +149,23 @@ def test_each_stop_signal_stops_the_fleet_and_the_run_resumes(tmp_path: Path, si
     assert [it["phi"] for it in summary(out)["iterations"]] == stored_phis(out)
 
 
+def test_ctrl_c_to_the_whole_process_group_is_one_line(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C signals every process of the group (the zygote included, which
+    printed a KeyboardInterrupt traceback): one line, 130, nothing left."""
+    out = tmp_path / "run"
+    argv = launch_argv(out, "--samples", "60", "--iterations", "2", *WAITS)
+    with running(argv) as proc:
+        line_starting(proc, "  iteration 0")
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == 130, stderr
+        assert stderr.strip().splitlines() == [
+            "launch: stopped by SIGINT; every process stopped, every finished iteration stored"
+        ], stderr
+        assert group_members(proc.pid) == []
+    assert resumable(out) and len(stored_phis(out)) >= 1
+
+
 @pytest.mark.slow
 def test_sigterm_at_50_random_moments_loses_nothing(tmp_path: Path) -> None:
     """Short runs, chained: launch, SIGTERM at a random moment, check the exit status, that
