@@ -8,23 +8,17 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
+from benchmarks.family import learning_sequence, random_scenario
 from ildmpc.bound import centralised_optimum
 from ildmpc.feedforward import rollout
-from ildmpc.formation import GRAPHS, make_graph
 from ildmpc.learning import RobotLearner
-from ildmpc.memory import INITIAL, LEARNING
+from ildmpc.memory import INITIAL
 from ildmpc.metrics import iteration_performance
-from ildmpc.scenario import PATH_KINDS, load_scenario, scenario_from_dict
-from ildmpc.simulate import RunResult, simulate
+from ildmpc.scenario import load_scenario
+from ildmpc.simulate import simulate
 
 pytestmark = pytest.mark.slow
 SCENARIOS = ["lane-change", "concentric-circles", "line"]
-
-
-def learning_sequence(result: RunResult) -> list[float]:
-    """[best initial Φ, Φ of each learning iteration]: what must not rise (system.md)."""
-    best_initial = min(it.phi for it in result.iterations if it.kind == INITIAL)
-    return [best_initial] + [it.phi for it in result.iterations if it.kind == LEARNING]
 
 
 def assert_non_increasing(phis: list[float], rel: float) -> None:
@@ -56,64 +50,6 @@ def test_final_ildmpc_beats_dmpc_and_rmpc(runs) -> None:
     dmpc = min(it.phi for it in uncertain.iterations if it.kind == INITIAL)
     assert final < dmpc
     assert final < robust.iterations[-1].phi
-
-
-GRAPH_KINDS = ("directed-ring", *GRAPHS)
-
-
-def random_graph(rng: np.random.Generator, n: int, seed: int) -> np.ndarray:
-    """One of every graph kind: a ring with some reverse edges (directed), or one of
-    `ildmpc.formation`'s (ring, ring with chords, random geometric)."""
-    kind = GRAPH_KINDS[int(rng.integers(len(GRAPH_KINDS)))]
-    if kind != "directed-ring":
-        return make_graph(kind, n, seed)
-    adj = np.zeros((n, n), dtype=int)
-    for i in range(n):
-        adj[i, (i + 1) % n] = 1
-        if rng.random() < 0.5:
-            adj[i, (i - 1) % n] = 1
-    np.fill_diagonal(adj, 0)
-    return adj
-
-
-def random_scenario(seed: int, iterations: int = 6):
-    """3–7 robots, every graph and path kind, random speeds, weights, bounds, uncertainty
-    and disturbance."""
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(3, 8))
-    adj = random_graph(rng, n, seed)
-    path = PATH_KINDS[int(rng.integers(len(PATH_KINDS)))]
-    robots = [
-        {
-            "x0": list(rng.uniform(-0.4, 0.4, 3)),
-            "rho0": float(rng.uniform(0, 5)),
-            "v_ref": float(rng.uniform(0.2, 1.5)),
-            "w_ref": float(rng.uniform(-1, 1)),
-            "C": list(rng.uniform(-0.3, 0.3, 2)),
-            "D": [0.1, 0.0],
-            "lam": list(rng.uniform(-0.5, 0.5, 2)),
-            "disturbance": [
-                [float(rng.uniform(0, 0.2)), float(rng.integers(0, 3)), float(rng.uniform(0, 2))]
-                for _ in range(3)
-            ],
-            "path": {"radius": 0.25 * (i + 1)} if path == "circle" else {},
-        }
-        for i in range(n)
-    ]
-    return scenario_from_dict(
-        {
-            "name": f"random-{seed}",
-            "dt": 0.1,
-            "samples": int(rng.integers(30, 60)),
-            "horizon": int(rng.integers(3, 12)),
-            "u_max": float(rng.uniform(0.5, 2.5)),
-            "iterations": iterations,
-            "adjacency": adj.tolist(),
-            "path": {"kind": path},
-            "robots": robots,
-        },
-        source=f"<random scenario {seed}>",
-    )
 
 
 @pytest.mark.parametrize("seed", [1, 5, 11])
