@@ -14,15 +14,17 @@ The coupling terms c are robot i's own, target ρ_j + ρ_ij^r for j ∈ N_i (the
 and those its path parameter causes in the costs of the robots that use it, target
 ρ_j − ρ_ji^r for every j with a_ji = 1: the part of the fleet's cost that i's decision moves.
 l runs over the safe set (the stored iterations of lowest fleet Φ, best first) and Q_i^l is
-their cost-to-go. With one stored iteration this is the paper's closed-loop constraint
-X(k+N|k) = X^{q−1}(k+N), ρ(k+N|k) = ρ^{q−1}(k+N), held by a stiff penalty W on the slack s
-so that every solve has a solution.
+their cost-to-go; its first point is the iteration's reference (`ildmpc.feedforward`: the
+robot's whole-iteration plan, halfway from the best iteration to its proposal). With one
+point this is the paper's closed-loop constraint X(k+N|k) = X_ref(k+N), ρ(k+N|k) =
+ρ_ref(k+N), held by a stiff penalty W on the slack s so that every solve has a solution.
 
 The robot then applies neither the proposal nor Learning MPC's candidate (its last plan
-shifted, closed with the best iteration's stored input) but the point halfway between:
+shifted, closed with the reference's input) but the point halfway between:
 every coupling term involves two robots, so with steps w_i + w_j ≤ 1 convexity bounds the
 fleet's cost of the combined plans by that of the candidates, and with an exact model the
-fleet's Φ cannot exceed the best stored iteration's (Theorem 2). A proposal that is not
+fleet's Φ cannot exceed the references' (Theorem 2; the references' cannot exceed the best
+stored iteration's, by the same argument between iterations). A proposal that is not
 cheaper than the candidate (solver tolerance) is not taken at all.
 
 The states are eliminated (condensed form), z = [U, μ, s]; the terminal condition stays an
