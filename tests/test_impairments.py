@@ -343,6 +343,26 @@ def test_a_robot_that_plans_for_its_command_delay_keeps_learning(latency_ms: int
     )
 
 
+def test_the_whole_iteration_plan_keeps_the_inputs_before_the_first_command() -> None:
+    """With a command delay d the plant applies its own inputs for the first d samples of
+    every iteration: the reference a robot tracks keeps them (else the shifted candidate
+    starts from a state the plant never reaches, and Φ rose at 2 and 3 samples of delay)."""
+    from ildmpc.learning import RobotLearner
+
+    d = 3
+    config = radio_from_dict({"impair": "commands", "latency_ms": 100 * d}, SCENARIO)
+    history = simulate_radio(SCENARIO, "ildmpc", 0, config)  # the two initial runs
+    learner = RobotLearner(SCENARIO, 1)
+    learner.delay = d
+    for it in history.iterations:
+        learner.remember_iteration(it)
+    learned = learner.learn()
+    best, reference = learned.safe_set[0], learned.reference
+    assert reference.gain > 0
+    np.testing.assert_array_equal(reference.u[:d], best.u[:d])
+    assert np.abs(reference.u[d:] - best.u[d:]).max() > 1e-3
+
+
 def test_a_delayed_decision_is_for_k_plus_d_and_its_plan_starts_at_k() -> None:
     from ildmpc.controllers import make_controller
     from ildmpc.controllers.base import IDLE
