@@ -65,6 +65,7 @@ from ildmpc.wire import (
     Rejections,
     StateMsg,
     TickMsg,
+    check_relay,
     decode_control,
     decode_join,
     decode_memory,
@@ -153,9 +154,9 @@ class Agent:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "state":
-            self._on_state(event[1], event[2])
+            self._on_state(*event[1:])
         elif tag == "plan":
-            self._on_plan(event[1], event[2], event[3])
+            self._on_plan(*event[1:])
         elif tag == "control":
             self._on_control(event[1], event[2])
         elif tag == "tick":
@@ -180,8 +181,15 @@ class Agent:
             self.handle(event)
         return self.orchestrator_seen
 
-    def _on_state(self, key: str, payload: bytes) -> None:
+    def _check_relayed(self, key: str, payload: bytes, relay: bytes | None | bool) -> None:
+        """With the relay, a copy on a radio key counts only with the plant's relay tag
+        (`relay`; False: not a radio key's copy, e.g. the state in a join reply)."""
+        if self.relay and relay is not False:
+            check_relay(key, payload, relay if isinstance(relay, bytes) else None)
+
+    def _on_state(self, key: str, payload: bytes, relay: bytes | None | bool = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_state(payload, self.robot, self.limits)
             if not newer(msg.q, msg.k, self.state_seen) or msg.q < self.q:
                 raise Rejected(STALE, f"state ({msg.q}, {msg.k}) after {self.state_seen}")
@@ -202,8 +210,9 @@ class Agent:
             return
         self.tick, self.tick_seen = msg, (msg.q, msg.k)
 
-    def _on_plan(self, j: int, key: str, payload: bytes) -> None:
+    def _on_plan(self, j: int, key: str, payload: bytes, relay: bytes | None = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_plan(payload, j, self.limits)
             order = msg.order
             if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
@@ -280,7 +289,7 @@ class Agent:
                     self._use_delays(msg.delays)
                     self._begin(msg.spec, joined_at=msg.k)
                     if msg.state is not None:
-                        self._on_state(key, msg.state)
+                        self._on_state(key, msg.state, relay=False)
                 return True
             log.warning("agent %d: no answer to its join query (try %d)", self.robot + 1, attempt)
         return False
@@ -568,16 +577,17 @@ def serve(args: argparse.Namespace) -> int:
             relay=args.relay,
         )
         state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
+        handler = events.relay_handler if args.relay else events.sample_handler
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
-            session.declare_subscriber(state_key, events.sample_handler("state")),
+            session.declare_subscriber(state_key, handler("state")),
             session.liveliness().declare_subscriber(
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
         for j in agent.sources:
             key = keys.radio(robot, j) if args.relay else keys.plan(j)
-            subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
+            subs.append(session.declare_subscriber(key, handler("plan", j)))
         if args.relay:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
@@ -612,4 +622,4 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("agent", build_parser(), serve, argv)
+    return run_main("agent", build_parser(), serve, argv, lambda args: f"agent/{args.robot}")

@@ -15,7 +15,7 @@ exactly as deploy/README.md describes for real hosts: a deployment from
 `python -m fleetlink.secure` (router with user/password authentication and access
 control), `launch --deployment … --listen tcp/10.77.0.1:7447 --remote-agents 1,…,N`, and on
 each robot host `python -m agents --robot I --connect tcp/10.77.0.1:7447 --zenoh-config
-robotI.json5 --key-file run.key`. A robot host reaches the router only over its veth: its
+robotI.json5 --key-file robotI.keys`. A robot host reaches the router only over its veth: its
 127.0.0.1 is its own. (The hosts share this machine's file system; on real hosts the
 deployment's files would be copied, each robot getting only its own credentials.)
 
@@ -254,7 +254,7 @@ def run_across(args: argparse.Namespace, lan: Lan, procs: Processes, out: Path) 
             argv = python("-m", "agents", "--robot", str(robot), "--connect", endpoint)
             argv += ["--run-id", lan.tag, *scenario]
             argv += ["--zenoh-config", str(deployment / f"robot{robot}.json5")]
-            argv += ["--key-file", str(deployment / "run.key")]
+            argv += ["--key-file", str(deployment / f"robot{robot}.keys")]
             agent = procs.start(
                 f"agent {robot}", host.name, argv, out / "logs" / f"agent{robot}.log"
             )

@@ -23,7 +23,10 @@ embedded router, so its rules matter only when the router is a separate process.
 
 `python -m fleetlink.secure --scenario S --run-id ID --out DIR` writes a deployment's
 files (for robots on other hosts); `launch --secure` writes one per run into its run
-directory. Every file is created with mode 0600 in a directory of mode 0700.
+directory. Every file is created with mode 0600 in a directory of mode 0700. With a key,
+`run.key` is the run's master key (the orchestrator's alone) and `<user>.keys` each other
+user's own credentials (`--key-file` of its process): a robot's host gets its client
+config and its `.keys` file, nothing else.
 """
 
 from __future__ import annotations
@@ -96,6 +99,18 @@ class Deployment:
 def robot_user(i: int) -> str:
     """The user of robot i's agent (0-based i; users are 1-based like keys)."""
     return f"robot{i + 1}"
+
+
+def identity_of(user: str) -> str:
+    """The wire identity of a deployment's user (robot3 → agent/3)."""
+    if user.startswith("robot") and user[5:].isdigit():
+        return f"agent/{int(user[5:])}"
+    return {"plant": wire.PLANT, "watch": wire.WATCH}.get(user, user)
+
+
+def credentials_file(directory: Path, user: str) -> Path:
+    """A user's own credentials in a deployment (--key-file of its process)."""
+    return directory / f"{user}.keys"
 
 
 def users(n: int) -> list[str]:
@@ -292,8 +307,16 @@ def write_deployment(
         clients[user] = path
     key_file = None
     if key is not None:
+        # The master key stays with the orchestrator; every other user gets its own
+        # credentials only (docs/protocol.md §4.9): <user>.keys.
         key_file = directory / KEY_FILE
         _write_private(key_file, wire.format_key(key))
+        receivers = [plan_receivers(scenario, j) for j in range(scenario.n)]
+        dealer = wire.Dealer(key, keys.run_id, scenario.n, receivers.__getitem__)
+        for user in creds:
+            if user != "orchestrator":
+                secret = wire.format_credentials(dealer.credentials(identity_of(user)))
+                _write_private(credentials_file(directory, user), secret)
     index = {"run_id": keys.run_id, "robots": scenario.n, "users": sorted(clients)}
     _write_private(directory / INDEX_FILE, (json.dumps(index, indent=2) + "\n").encode())
     return Deployment(directory, keys.run_id, scenario.n, router, clients, key_file)
@@ -364,7 +387,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for user, path in deployment.clients.items():
         print(f"{user}: {path}")
     if deployment.key_file is not None:
-        print(f"run key: {deployment.key_file}")
+        print(f"master key (the orchestrator's only): {deployment.key_file}")
+        for user in deployment.clients:
+            if user != "orchestrator":
+                print(f"{user} credentials: {credentials_file(deployment.directory, user)}")
     return EXIT_OK
 
 

@@ -80,8 +80,11 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
         type=Path,
         default=None,
         metavar="FILE",
-        help="the run's message-authentication key (hex, one line; mode 0600)"
-        + ("" if router else "; or --key-fd"),
+        help=(
+            "the run's master key (hex, one line; mode 0600)"
+            if router
+            else "this process's credentials (JSON from the deployment; mode 0600); or --key-fd"
+        ),
     )
     if not router:
         parser.add_argument(
@@ -89,7 +92,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
             type=int,
             default=None,
             metavar="FD",
-            help="read the run's key from this inherited file descriptor (the orchestrator's way)",
+            help="read this process's credentials from an inherited file descriptor "
+            "(the orchestrator's way)",
         )
 
 
@@ -97,15 +101,20 @@ class RunKeyError(ValueError):
     """The run key cannot be read: a one-line reason naming the option."""
 
 
+def _read_private(path: Path) -> bytes:
+    """A file only its owner may read (a key or credentials file)."""
+    mode = path.stat().st_mode
+    if mode & 0o077:
+        raise RunKeyError(
+            f"--key-file: {path} is readable by others (mode {mode & 0o777:04o}); chmod 600 it"
+        )
+    return path.read_bytes()
+
+
 def read_key_file(path: Path) -> bytes:
-    """The key in a key file, which only its owner may read."""
+    """The master key in a key file (the orchestrator's), which only its owner may read."""
     try:
-        mode = path.stat().st_mode
-        if mode & 0o077:
-            raise RunKeyError(
-                f"--key-file: {path} is readable by others (mode {mode & 0o777:04o}); chmod 600 it"
-            )
-        return wire.parse_key(path.read_bytes())
+        return wire.parse_key(_read_private(path))
     except OSError as exc:
         raise RunKeyError(f"--key-file: {path}: {exc.strerror}") from None
     except ValueError as exc:
@@ -114,25 +123,41 @@ def read_key_file(path: Path) -> bytes:
         raise RunKeyError(f"--key-file: {path}: {exc}") from None
 
 
-def read_run_key(args: argparse.Namespace) -> bytes | None:
-    """A child's run key, from `--key-fd` (read to its end, then closed) or `--key-file`."""
+def read_run_key(args: argparse.Namespace) -> wire.Credentials | None:
+    """A child's credentials, from `--key-fd` (read to its end, then closed) or
+    `--key-file` (a credentials file of a deployment, mode 0600)."""
     fd = getattr(args, "key_fd", None)
     if fd is not None:
         if fd < 3:
             raise RunKeyError(f"--key-fd: {fd} is not an inherited descriptor (≥ 3)")
         chunks = []
         try:
-            while chunk := os.read(fd, 4096):
+            while chunk := os.read(fd, 65536):
                 chunks.append(chunk)
             os.close(fd)
-            return wire.parse_key(b"".join(chunks))
+            return wire.parse_credentials(b"".join(chunks))
         except OSError as exc:
             raise RunKeyError(f"--key-fd: {fd}: {exc.strerror}") from None
         except ValueError as exc:
             raise RunKeyError(f"--key-fd: {fd}: {exc}") from None
-    if args.key_file is not None:
-        return read_key_file(args.key_file)
-    return None
+    if args.key_file is None:
+        return None
+    try:
+        return wire.parse_credentials(_read_private(args.key_file))
+    except OSError as exc:
+        raise RunKeyError(f"--key-file: {args.key_file}: {exc.strerror}") from None
+    except ValueError as exc:
+        if isinstance(exc, RunKeyError):
+            raise
+        raise RunKeyError(f"--key-file: {args.key_file}: {exc}") from None
+
+
+def expect_identity(creds: wire.Credentials, identity: str) -> None:
+    """A process runs only under its own identity's credentials."""
+    if creds.identity != identity:
+        raise RunKeyError(
+            f"--key-file: the credentials are {creds.identity!r}'s, this process is {identity!r}"
+        )
 
 
 def free_endpoint() -> str:
@@ -179,6 +204,18 @@ class EventQueue:
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return on_sample
+
+    def relay_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
+        """A subscriber callback for the radio relay's copies: enqueue (tag, *extra, key,
+        payload bytes, the attachment's bytes or None — the plant's relay tag)."""
+        put = self._q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            attachment = sample.attachment
+            relay = None if attachment is None else attachment.to_bytes()
+            put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes(), relay))
 
         return on_sample
 
@@ -309,21 +346,24 @@ def run_main(
     parser: argparse.ArgumentParser,
     body: Callable[[argparse.Namespace], int],
     argv: Sequence[str] | None,
+    identity: Callable[[argparse.Namespace], str],
 ) -> int:
-    """The shared `main` of a child: parse, set up, run, and turn bad input into exit 2."""
+    """The shared `main` of a child: parse, set up, run, and turn bad input into exit 2.
+    `identity(args)` is the identity whose credentials the process must be given."""
     die_with_parent()
     args = parser.parse_args(argv)
     configure_child_logging(role, args.verbose)
     install_signal_handlers()
     try:
-        key = read_run_key(args)
-        if key is None:
-            raise RunKeyError("no run key: give --key-file FILE (or --key-fd FD)")
+        creds = read_run_key(args)
+        if creds is None:
+            raise RunKeyError("no credentials: give --key-file FILE (or --key-fd FD)")
+        expect_identity(creds, identity(args))
     except RunKeyError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        wire.use_key(key, args.run_id or "default")
+        wire.use_key(creds, args.run_id or "default")
     except ValueError as exc:
         print(f"{parser.prog}: error: --run-id: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -40,6 +40,7 @@ from fleetlink.session import (
     Terminated,
     add_zenoh_arguments,
     child_scenario,
+    expect_identity,
     install_signal_handlers,
     read_run_key,
     zenoh_config,
@@ -215,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = child_scenario(args)
     try:
         args.run_key = read_run_key(args)  # with it, messages' tags are checked too
+        if args.run_key is not None:
+            expect_identity(args.run_key, wire.WATCH)  # the watch user's credentials
     except RunKeyError as exc:
         raise BadInput(str(exc)) from None
     console = get_console()

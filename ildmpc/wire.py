@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import logging
 import math
 import re
@@ -176,26 +177,87 @@ def plan_receivers(scenario: Scenario, j: int) -> tuple[int, ...]:
 
 # --------------------------------------------------------------------------- authentication
 
-KEY_BYTES = 32  # a new run key
+KEY_BYTES = 32  # a new master key
 MIN_KEY_BYTES = 16
-TAG_BYTES = 16  # HMAC-SHA256 truncated to 128 bits
-# A tagged message ends with its map's last entry: the key "mac" (fixstr 3) and a bin 8 of
-# TAG_BYTES bytes, the tag itself. The tag covers everything before it.
-_TAG_TRAILER = b"\xa3mac\xc4" + bytes([TAG_BYTES])
+TAG_BYTES = 16  # one receiver's HMAC-SHA256 tag, truncated to 128 bits
+ENTRY_BYTES = 4 + TAG_BYTES  # a receiver's id and its tag
+WATCH = "watch"  # a read-only observer's identity: it receives states, commands, control
+# The 32-bit ids of the receivers in a message's tag block (agent/<i> is i).
+_SINGLETON_IDS = {ORCHESTRATOR: 0xFFFFFFFF, PLANT: 0xFFFFFFFE, WATCH: 0xFFFFFFFD}
+
+
+def receiver_id(name: str) -> int:
+    """The id of a receiver in a message's tag block: agent/<i> → i, the others fixed."""
+    if name in _SINGLETON_IDS:
+        return _SINGLETON_IDS[name]
+    if name.startswith("agent/") and name[6:].isdigit() and 1 <= int(name[6:]) <= MAX_ROBOTS:
+        return int(name[6:])
+    raise ValueError(f"{name!r} is not an identity of the fleet")
+
+
+def _identity_of(number: int, n: int) -> str | None:
+    """The identity of a receiver id in a fleet of n robots (None: no such identity)."""
+    for name, known in _SINGLETON_IDS.items():
+        if number == known:
+            return name
+    return agent_name(number - 1) if 1 <= number <= n else None
+
+
+def identities(n: int) -> list[str]:
+    """Every identity of a fleet of n robots."""
+    return [ORCHESTRATOR, PLANT, WATCH, *(agent_name(i) for i in range(n))]
+
+
+def _derive(secret: bytes, label: bytes, name: str) -> bytes:
+    return hmac.new(secret, label + b"\0" + name.encode(), hashlib.sha256).digest()
+
+
+def receive_secret(master: bytes, identity: str) -> bytes:
+    """A process's receiving secret R, from which it derives every key sent to it."""
+    return _derive(master, b"ildmpc receive", identity)
+
+
+def pair_key(receive: bytes, sender: str) -> bytes:
+    """K(sender → receiver) = HMAC-SHA256(R_receiver, "ildmpc pair" ‖ 0 ‖ sender): the
+    receiver derives it from its own secret; the sender is handed it by the orchestrator."""
+    return _derive(receive, b"ildmpc pair", sender)
+
+
+def audience_of(identity: str, n: int, plan_receivers: Callable[[int], Sequence[int]]) -> list[str]:
+    """Whom `identity` sends tagged messages to (the send keys it is given): the plant and the
+    orchestrator send to everyone; agent i to the plant, the orchestrator, the watchers and
+    the robots that take its plans; a watcher to no one."""
+    if identity in (PLANT, ORCHESTRATOR):
+        return [name for name in identities(n) if name != identity]
+    if identity == WATCH:
+        return []
+    i = receiver_id(identity) - 1
+    return [PLANT, ORCHESTRATOR, WATCH, *(agent_name(j) for j in plan_receivers(i))]
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """One process's secrets: its identity, its receiving secret, and a key per receiver
+    it sends to. They let it check what is sent to it and tag what it sends; they do not let
+    it make a message from anyone else that any other process would accept."""
+
+    identity: str
+    receive: bytes
+    send: Mapping[str, bytes]
 
 
 def new_key() -> bytes:
-    """A fresh random run key."""
+    """A fresh random master key (the orchestrator's, one per run)."""
     return secrets.token_bytes(KEY_BYTES)
 
 
 def format_key(key: bytes) -> bytes:
-    """A key as a key file holds it: hexadecimal, one line."""
+    """A master key as a key file holds it: hexadecimal, one line."""
     return key.hex().encode() + b"\n"
 
 
 def parse_key(data: bytes) -> bytes:
-    """The key of a key file (or key pipe): hexadecimal digits, surrounding space ignored.
+    """The key of a master key file: hexadecimal digits, surrounding space ignored.
     Raises ValueError with a one-line reason."""
     try:
         key = bytes.fromhex(data.strip().decode("ascii"))
@@ -206,48 +268,305 @@ def parse_key(data: bytes) -> bytes:
     return key
 
 
+def format_credentials(creds: Credentials) -> bytes:
+    """A process's credentials file (or key pipe): JSON, keys in hexadecimal."""
+    body = {
+        "identity": creds.identity,
+        "receive": creds.receive.hex(),
+        "send": {name: key.hex() for name, key in creds.send.items()},
+    }
+    return (json.dumps(body, indent=1) + "\n").encode()
+
+
+def parse_credentials(data: bytes) -> Credentials:
+    """The credentials of a credentials file; ValueError with a one-line reason."""
+    try:
+        body = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise ValueError("not a credentials file (JSON with identity, receive, send)") from None
+    if not isinstance(body, dict) or not isinstance(body.get("send"), dict):
+        raise ValueError("not a credentials file (JSON with identity, receive, send)")
+    identity = body.get("identity")
+    try:
+        receiver_id(str(identity))
+        for name in body["send"]:
+            receiver_id(name)
+    except ValueError as exc:
+        raise ValueError(f"credentials: {exc}") from None
+
+    def key(value: object, what: str) -> bytes:
+        try:
+            raw = bytes.fromhex(value) if isinstance(value, str) else b""
+        except ValueError:
+            raw = b""
+        if len(raw) < MIN_KEY_BYTES:
+            raise ValueError(f"credentials: {what} is not a hexadecimal key of ≥ 16 bytes")
+        return raw
+
+    send = {name: key(value, f"send.{name}") for name, value in body["send"].items()}
+    return Credentials(str(identity), key(body.get("receive"), "receive"), send)
+
+
+def _block_header(length: int) -> bytes:
+    """msgpack's header of a bin of `length` bytes (the smallest, as msgpack packs it)."""
+    if length < 1 << 8:
+        return b"\xc4" + bytes([length])
+    if length < 1 << 16:
+        return b"\xc5" + length.to_bytes(2, "big")
+    return b"\xc6" + length.to_bytes(4, "big")
+
+
+def _robot_in(origin: str, depth: int) -> int | None:
+    """The 0-based robot a key names (robot/<i>/…, radio/<i>/…, memory/<i>/…, join/<i>)."""
+    parts = origin.split("/")
+    if len(parts) > depth + 1 and parts[depth + 1].isdigit():
+        return int(parts[depth + 1]) - 1
+    return None
+
+
 class Auth:
-    """The run's message authentication: tag = HMAC-SHA256(key, origin ‖ 0x00 ‖ signed)[:16],
-    `origin` the full key a message is first published on (it names the run), `signed` the
-    message's bytes before the tag."""
+    """One process's message authentication (docs/protocol.md §4.9): it tags what it sends
+    with one tag per receiver, HMAC-SHA256(K(me → r), origin ‖ 0x00 ‖ signed)[:16], and
+    checks on what it receives only the tag made for it, under K(sender → me), which it
+    derives from its receiving secret. `origin` is the full key a message is first
+    published on (it names the run), `signed` the message's bytes before the tag block."""
 
-    def __init__(self, key: bytes, run_id: str) -> None:
-        if len(key) < MIN_KEY_BYTES:
-            raise ValueError(f"a key of {len(key)} bytes is too short (at least {MIN_KEY_BYTES})")
+    def __init__(self, creds: Credentials, run_id: str) -> None:
+        self.identity = creds.identity
         self.keys = Keys(run_id)
-        self._mac = hmac.new(key, digestmod=hashlib.sha256)
+        self._me = receiver_id(creds.identity).to_bytes(4, "big")
+        self._receive = creds.receive
+        self._send = {
+            name: hmac.new(key, digestmod=hashlib.sha256) for name, key in creds.send.items()
+        }
+        self._incoming: dict[str, Any] = {}  # sender → HMAC keyed with K(sender → me)
+        self._plans: dict[tuple[str, str, int | None], list[tuple[bytes, Any]]] = {}
 
-    def tag(self, origin: str, signed: bytes) -> bytes:
-        mac = self._mac.copy()
-        mac.update(origin.encode())
-        mac.update(b"\0")
-        mac.update(signed)
-        return mac.digest()[:TAG_BYTES]
+    # ------------------------------------------------------------ sending
+
+    def audience(self, kind: str, sender: str, robot: int | None) -> list[str]:
+        """The receivers a message gets a tag for (docs/protocol.md §4.9's table)."""
+        own = agent_name(robot) if robot is not None and 0 <= robot < MAX_ROBOTS else None
+        if kind == STATE:
+            wanted = [ORCHESTRATOR, WATCH, own]
+        elif kind in (TICK, MEMORY) or (kind == JOIN and sender == ORCHESTRATOR):
+            wanted = [own]
+        elif kind == JOIN:
+            wanted = [ORCHESTRATOR]
+        elif kind == CMD:
+            wanted = [PLANT, ORCHESTRATOR, WATCH]
+        elif kind == PLAN:
+            return [PLANT, *(name for name in self._plan_audience(sender) if name != sender)]
+        else:  # control, and anything else: everyone this process sends to
+            return self._everyone()
+        return [name for name in wanted if name is not None and self._can_send(sender, name)]
+
+    def _tags_as(self, sender: str) -> bool:
+        return sender == self.identity
+
+    def _can_send(self, sender: str, receiver: str) -> bool:
+        return sender == self.identity and receiver in self._send
+
+    def _everyone(self) -> list[str]:
+        return list(self._send)
+
+    def _plan_audience(self, sender: str) -> list[str]:
+        return [name for name in self._send if name.startswith("agent/")]
+
+    def _send_mac(self, sender: str, receiver: str) -> Any:
+        if sender != self.identity:
+            raise ValueError(f"{self.identity} cannot tag a message of {sender}")
+        return self._send[receiver]
 
     def seal(self, origin: str, body: dict[str, Any]) -> bytes:
-        """The body packed with its tag as the map's last entry."""
+        """The body packed with its tag block as the map's last entry, `mac`: for each
+        receiver (ids ascending) its 4-byte id and 16-byte tag, then the count (2 bytes)."""
+        sender, kind = str(body.get("sender")), str(body.get("type"))
+        robot = _robot_in(origin, self.keys._depth)
+        plan = self._plans.get((kind, sender, robot))
+        if plan is None:  # per (kind, sender, robot): the receivers' ids and keyed HMACs
+            if not self._tags_as(sender):
+                raise ValueError(f"{self.identity} cannot tag a message of {sender}")
+            receivers = sorted(self.audience(kind, sender, robot), key=receiver_id)
+            plan = [(receiver_id(r).to_bytes(4, "big"), self._send_mac(sender, r)) for r in receivers]
+            self._plans[(kind, sender, robot)] = plan
+        size = len(plan) * ENTRY_BYTES + 2
         body.pop("mac", None)
-        body["mac"] = bytes(TAG_BYTES)
-        packed = _pack(body)
-        signed = packed[:-TAG_BYTES]
-        return signed + self.tag(origin, signed)
+        body["mac"] = bytes(size)
+        signed = _pack(body)[:-size]
+        data = origin.encode() + b"\0" + signed
+        parts = [signed]
+        for ident, keyed in plan:
+            mac = keyed.copy()
+            mac.update(data)
+            parts += (ident, mac.digest()[:TAG_BYTES])
+        parts.append(len(plan).to_bytes(2, "big"))
+        return b"".join(parts)
 
-    def check(self, origin: str, payload: bytes) -> None:
-        """Raises Rejected(forged) unless `payload` ends with the tag of everything before it."""
-        end = len(payload) - TAG_BYTES
-        if end < len(_TAG_TRAILER) or not payload.endswith(_TAG_TRAILER, 0, end):
+    def relay_tag(self, key: str, payload: bytes, to: str) -> bytes:
+        """The plant's tag on a copy it relays on radio key `key` to `to` (a Zenoh
+        attachment): a republished original, or a copy moved to another key, has none."""
+        mac = self._send_mac(PLANT, to).copy()
+        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
+        return mac.digest()[:TAG_BYTES]
+
+    # ------------------------------------------------------------ receiving
+
+    def _incoming_mac(self, sender: str) -> Any:
+        mac = self._incoming.get(sender)
+        if mac is None:
+            mac = hmac.new(pair_key(self._receive, sender), digestmod=hashlib.sha256)
+            self._incoming[sender] = mac
+        return mac
+
+    @staticmethod
+    def _block(payload: bytes) -> tuple[int, int]:
+        """(end of the signed bytes, entries) of a message's tag block; Rejected(forged) if
+        it does not end with one."""
+        if len(payload) < 2:
             raise Rejected(FORGED, "no authentication tag")
-        if not hmac.compare_digest(payload[end:], self.tag(origin, payload[:end])):
-            raise Rejected(FORGED, "the authentication tag is wrong")
+        count = int.from_bytes(payload[-2:], "big")
+        size = count * ENTRY_BYTES + 2
+        trailer = b"\xa3mac" + _block_header(size)
+        end = len(payload) - size
+        if count == 0 or end < len(trailer) or not payload.endswith(trailer, 0, end):
+            raise Rejected(FORGED, "no authentication tag")
+        return end, count
+
+    def check(self, sender: str, origin: str, payload: bytes) -> int:
+        """Raises Rejected(forged) unless `payload` carries, for this process, the tag
+        `sender` makes of everything before the tag block; returns the block's size."""
+        end, count = self._block(payload)
+        data = origin.encode() + b"\0" + payload[:end]
+        self._verify(sender, data, payload, end, count)
+        return len(payload) - end
+
+    def _verify(self, sender: str, data: bytes, payload: bytes, end: int, count: int) -> None:
+        me = self._me
+        for at in range(end, end + count * ENTRY_BYTES, ENTRY_BYTES):
+            if payload[at : at + 4] == me:
+                mac = self._incoming_mac(sender).copy()
+                mac.update(data)
+                tag = payload[at + 4 : at + ENTRY_BYTES]
+                if hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+                    return
+                raise Rejected(FORGED, f"the authentication tag for {self.identity} is wrong")
+        raise Rejected(FORGED, f"no authentication tag for {self.identity}")
+
+    def check_relay(self, key: str, payload: bytes, tag: bytes | None) -> None:
+        """Raises Rejected(forged) unless `tag` is the plant's relay tag of `payload` on
+        `key` for this process."""
+        if tag is None or len(tag) != TAG_BYTES:
+            raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
+        mac = self._incoming_mac(PLANT).copy()
+        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
+        if not hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+            raise Rejected(FORGED, "the plant's relay tag is wrong")
+
+
+class Dealer(Auth):
+    """The holder of a run's master key: it derives every process's credentials
+    (`credentials`, `auth`), and, as an `Auth`, tags a message as its own sender would and
+    checks every tag of a message. The orchestrator deals; its own session uses
+    `auth(ORCHESTRATOR)`. Tests and tools that hold the master key use a Dealer directly."""
+
+    def __init__(
+        self,
+        master: bytes,
+        run_id: str,
+        robots: int,
+        plan_receivers: Callable[[int], Sequence[int]] | None = None,
+    ) -> None:
+        if len(master) < MIN_KEY_BYTES:
+            raise ValueError(
+                f"a key of {len(master)} bytes is too short (at least {MIN_KEY_BYTES})"
+            )
+        self.master = master
+        self.robots = robots
+        self.plan_receivers = plan_receivers or (
+            lambda j: [i for i in range(robots) if i != j]
+        )
+        super().__init__(Credentials(ORCHESTRATOR, receive_secret(master, ORCHESTRATOR), {}), run_id)
+        self._receives = {name: receive_secret(master, name) for name in identities(robots)}
+        self._pairs: dict[tuple[str, str], Any] = {}
+
+    def credentials(self, identity: str) -> Credentials:
+        """What process `identity` is given: its receiving secret and its send keys."""
+        send = {
+            name: pair_key(self._receive_of(name), identity)
+            for name in audience_of(identity, self.robots, self.plan_receivers)
+        }
+        return Credentials(identity, self._receive_of(identity), send)
+
+    def auth(self, identity: str) -> Auth:
+        return Auth(self.credentials(identity), self.keys.run_id)
+
+    def _receive_of(self, name: str) -> bytes:
+        secret = self._receives.get(name)
+        if secret is None:
+            secret = self._receives[name] = receive_secret(self.master, name)
+        return secret
+
+    def _pair(self, sender: str, receiver: str) -> Any:
+        mac = self._pairs.get((sender, receiver))
+        if mac is None:
+            key = pair_key(self._receive_of(receiver), sender)
+            mac = self._pairs[(sender, receiver)] = hmac.new(key, digestmod=hashlib.sha256)
+        return mac
+
+    def _tags_as(self, sender: str) -> bool:
+        return True
+
+    def _can_send(self, sender: str, receiver: str) -> bool:
+        return True
+
+    def _everyone(self) -> list[str]:
+        return identities(self.robots)
+
+    def _plan_audience(self, sender: str) -> list[str]:
+        try:
+            j = receiver_id(sender) - 1
+        except ValueError:
+            return []
+        return [agent_name(i) for i in self.plan_receivers(j)]
+
+    def _send_mac(self, sender: str, receiver: str) -> Any:
+        return self._pair(sender, receiver)
+
+    def _verify(self, sender: str, data: bytes, payload: bytes, end: int, count: int) -> None:
+        for at in range(end, end + count * ENTRY_BYTES, ENTRY_BYTES):
+            name = _identity_of(int.from_bytes(payload[at : at + 4], "big"), self.robots)
+            if name is None:
+                raise Rejected(FORGED, "a tag for no identity of the fleet")
+            mac = self._pair(sender, name).copy()
+            mac.update(data)
+            if not hmac.compare_digest(payload[at + 4 : at + ENTRY_BYTES], mac.digest()[:16]):
+                raise Rejected(FORGED, f"the authentication tag for {name} is wrong")
+
+    def check_relay(self, key: str, payload: bytes, tag: bytes | None) -> None:
+        to = _robot_in(key, self.keys._depth)
+        if tag is None or to is None:
+            raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
+        mac = self._pair(PLANT, agent_name(to)).copy()
+        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
+        if not hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+            raise Rejected(FORGED, "the plant's relay tag is wrong")
 
 
 _process_auth: Auth | None = None
 
 
-def use_key(key: bytes | None, run_id: str) -> Auth | None:
-    """Set this process's key (None: no authentication) for every `auth=None` call."""
+def use_key(secret: Credentials | bytes | None, run_id: str, robots: int = 0) -> Auth | None:
+    """Set this process's authentication for every `auth=None` call: its credentials (a
+    process of the fleet), a master key (a tool or test that holds it: a `Dealer` for a
+    fleet of `robots`), or None (no authentication: a watcher without credentials)."""
     global _process_auth
-    _process_auth = None if key is None else Auth(key, run_id)
+    if secret is None:
+        _process_auth = None
+    elif isinstance(secret, Credentials):
+        _process_auth = Auth(secret, run_id)
+    else:
+        _process_auth = Dealer(secret, run_id, robots or MAX_ROBOTS)
     return _process_auth
 
 
@@ -257,6 +576,21 @@ def process_auth() -> Auth | None:
 
 def _the(auth: Auth | None) -> Auth | None:
     return auth if auth is not None else _process_auth
+
+
+def relay_tag(key: str, payload: bytes, to: int, *, auth: Auth | None = None) -> bytes | None:
+    """The plant's relay tag on a copy for robot `to` on radio key `key` (None: no
+    authentication)."""
+    auth = _the(auth)
+    return None if auth is None else auth.relay_tag(key, payload, agent_name(to))
+
+
+def check_relay(key: str, payload: bytes, tag: bytes | None, *, auth: Auth | None = None) -> None:
+    """Rejected(forged) unless `tag` is the plant's relay tag of `payload` on `key` (a
+    receiver without authentication checks nothing)."""
+    auth = _the(auth)
+    if auth is not None:
+        auth.check_relay(key, payload, tag)
 
 
 # --------------------------------------------------------------------------- limits
@@ -582,7 +916,7 @@ def _unpack(
     if auth is not None:
         if origin is None:  # a decoder that does not say where its messages come from
             raise Rejected(FORGED, f"no origin to check a {kind} message's tag against")
-        auth.check(origin(auth.keys), payload)
+        block = auth.check(sender, origin(auth.keys), payload)
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many kinds; every one means "not a message"
@@ -603,8 +937,8 @@ def _unpack(
     mac = body.get("mac")
     if mac is not None and type(mac) is not bytes:
         raise Rejected(MALFORMED, "mac: not bytes")
-    if auth is not None and mac != payload[-TAG_BYTES:]:
-        raise Rejected(FORGED, "the tag is not the message's last entry")
+    if auth is not None and mac != payload[-block:]:
+        raise Rejected(FORGED, "the tag block is not the message's last entry")
     return body
 
 

@@ -64,7 +64,9 @@ from ildmpc.wire import (
     START,
     STATE,
     STOP,
-    Auth,
+    ORCHESTRATOR,
+    PLANT,
+    Dealer,
     Keys,
     Limits,
     Rejected,
@@ -75,14 +77,17 @@ from ildmpc.wire import (
     encode_control,
     encode_join,
     encode_memory,
-    format_key,
+    agent_name,
+    format_credentials,
     new_key,
+    plan_sources,
 )
 from runstore.store import IterationStore
 
 log = logging.getLogger("orchestrator.fleet")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+_PIPE_BYTES = 65536  # Linux's pipe capacity: credentials are written before the child runs
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -260,8 +265,13 @@ class Fleet:
         self.n = config.scenario.n
         self.limits = Limits.of(config.scenario, config.command_delays)
         self.keys = Keys(config.run_id)
+        # The run's master key: every process's credentials are derived from it, and each
+        # child gets only its own (docs/protocol.md §4.9).
         self.key = config.key if config.key is not None else new_key()
-        self.auth = Auth(self.key, config.run_id)
+        sources = [set(plan_sources(self.scenario, i)) for i in range(self.n)]
+        receivers = [[i for i in range(self.n) if j in sources[i]] for j in range(self.n)]
+        self.dealer = Dealer(self.key, config.run_id, self.n, receivers.__getitem__)
+        self.auth = self.dealer.auth(ORCHESTRATOR)
         self.events = EventQueue()
         self.rejections = Rejections("orchestrator", log)
         self.children: list[Child] = []  # the current process of each role
@@ -421,11 +431,16 @@ class Fleet:
         return child
 
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
-        """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
+        """Start a child with its credentials (and no one else's) on a pipe it inherits
+        (`--key-fd`)."""
         env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+        identity = PLANT if robot is None else agent_name(robot)
+        secret = format_credentials(self.dealer.credentials(identity))
         read, write = os.pipe()
         try:
-            os.write(write, format_key(self.key))  # far below a pipe's capacity
+            if len(secret) > _PIPE_BYTES:
+                raise ValueError(f"{identity}'s credentials do not fit a pipe ({len(secret)} B)")
+            os.write(write, secret)
             os.close(write)
             write = -1
             proc = subprocess.Popen(

@@ -49,6 +49,7 @@ from ildmpc.wire import (
     STALE,
     START,
     Keys,
+    PLANT,
     Limits,
     Rejected,
     Rejections,
@@ -60,6 +61,7 @@ from ildmpc.wire import (
     newer,
     plan_receivers,
     plan_sources,
+    relay_tag,
 )
 from plant.radio import RadioRelay
 
@@ -129,14 +131,18 @@ class PlantEmulator:
         tick_pubs = [declare(keys.tick(i), congestion_control=_BLOCK) for i in range(n)]
         self.publishers += [*plan_pubs.values(), *state_pubs, *tick_pubs]
 
+        def relayed(pub: zenoh.Publisher, to: int, payload: bytes) -> None:
+            """A copy as it left the radio, with the plant's relay tag (docs/protocol.md §4.9)."""
+            pub.put(payload, attachment=relay_tag(str(pub.key_expr), payload, to))
+
         def tick(to: int, state: int, plans: dict[int, int]) -> None:
             tick_pubs[to].put(encode_tick(to, self.q, self.k, state=state, plans=plans))
 
         return RadioRelay(
             Medium(radio, self.scenario, realtime=self.realtime),
             [plan_sources(self.scenario, i) for i in range(n)],
-            publish_plan=lambda to, sender, payload: plan_pubs[(to, sender)].put(payload),
-            publish_state=lambda to, payload: state_pubs[to].put(payload),
+            publish_plan=lambda to, sender, payload: relayed(plan_pubs[(to, sender)], to, payload),
+            publish_state=lambda to, payload: relayed(state_pubs[to], to, payload),
             publish_tick=tick,
             command_delays=self.delays,
         )
@@ -438,4 +444,4 @@ def load_radio(path: Path, scenario: Scenario) -> RadioConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("plant", build_parser(), serve, argv)
+    return run_main("plant", build_parser(), serve, argv, lambda args: PLANT)

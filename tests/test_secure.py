@@ -465,7 +465,7 @@ def remote_robot5(
         python, "-m", "agents", "--robot", "5", "--connect", endpoint, "--run-id", "lab",
         *scenario,
         "--zenoh-config", str(deployment / "robot5.json5"),
-        "--key-file", str(deployment / "run.key"),
+        "--key-file", str(deployment / "robot5.keys"),
         "--plan-timeout", "30",
     ]  # fmt: skip
     return argv, robot5

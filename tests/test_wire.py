@@ -42,9 +42,10 @@ from ildmpc.wire import (
 
 LIMITS = Limits(robots=5, samples=20, horizon=10, u_max=2.0)
 RUN = "run-7"
-AUTH = wire.Auth(bytes(range(32)), RUN)
-OTHER_KEY = wire.Auth(bytes(range(1, 33)), RUN)
-OTHER_RUN = wire.Auth(bytes(range(32)), "run-8")
+# Dealers: they hold a run's master key, tag as each message's sender and check every tag.
+AUTH = wire.Dealer(bytes(range(32)), RUN, LIMITS.robots)
+OTHER_KEY = wire.Dealer(bytes(range(1, 33)), RUN, LIMITS.robots)
+OTHER_RUN = wire.Dealer(bytes(range(32)), "run-8", LIMITS.robots)
 NONCE = b"\x01" * 12
 AWKWARD = [0.1, -0.0, 5e-324, 1.7976931348623157e308, -1 / 3, 2.0**-1074 * 3]
 
@@ -360,7 +361,9 @@ def tagged_messages(auth: wire.Auth | None) -> list[tuple[bytes, object]]:
 def test_every_message_carries_a_tag_that_only_the_run_key_makes(index: int) -> None:
     payload, decode = tagged_messages(AUTH)[index]
     body = unpack(payload)
-    assert list(body)[-1] == "mac" and len(body["mac"]) == wire.TAG_BYTES
+    block = body["mac"]  # per receiver: its 4-byte id and 16-byte tag; then the count
+    assert list(body)[-1] == "mac" and len(block) % wire.ENTRY_BYTES == 2
+    assert int.from_bytes(block[-2:], "big") == len(block) // wire.ENTRY_BYTES >= 1
     decode(payload, AUTH)  # accepted under the run's key
     decode(payload, None)  # and by a receiver that does not check (the tag is ignored)
     untagged, _ = tagged_messages(None)[index]
@@ -369,7 +372,7 @@ def test_every_message_carries_a_tag_that_only_the_run_key_makes(index: int) -> 
     flipped[len(payload) // 2] ^= 0x04
     for forged in (
         untagged,  # no tag
-        payload[:-1] + bytes([payload[-1] ^ 1]),  # a wrong tag
+        payload[:-3] + bytes([payload[-3] ^ 1]) + payload[-2:],  # a wrong tag
         bytes(flipped),  # a changed body
         tagged_messages(OTHER_KEY)[index][0],  # another key
         tagged_messages(OTHER_RUN)[index][0],  # the same key, another run
@@ -423,7 +426,78 @@ def test_key_files() -> None:
         with pytest.raises(ValueError):
             wire.parse_key(bad)
     with pytest.raises(ValueError):
-        wire.Auth(b"short", RUN)
+        wire.Dealer(b"short", RUN, 5)
+
+
+def test_credentials_files_round_trip_and_refuse_what_is_not_one() -> None:
+    creds = AUTH.credentials("agent/3")
+    assert wire.parse_credentials(wire.format_credentials(creds)) == creds
+    assert set(creds.send) == {"plant", "orchestrator", "watch", "agent/1", "agent/2",
+                               "agent/4", "agent/5"}  # fmt: skip
+    assert AUTH.credentials("watch").send == {}
+    for bad in (
+        b"",
+        b"[]",
+        b'{"identity": "agent/3", "receive": "00", "send": {}}',  # too short
+        b'{"identity": "robot3", "receive": "' + b"00" * 32 + b'", "send": {}}',
+        b'{"identity": "plant", "receive": "' + b"00" * 32 + b'", "send": {"x": "00"}}',
+        b"\xff\xfe",
+    ):
+        with pytest.raises(ValueError):
+            wire.parse_credentials(bad)
+
+
+# --------------------------------------------------------------------------- identities
+
+
+def test_one_process_credentials_check_what_is_sent_to_it_and_tag_only_as_itself() -> None:
+    """Each receiver checks only its own tag, under a key it derives; its credentials can tag
+    only as itself, so agent 2's secret cannot speak for the plant, agent 3 or the
+    orchestrator to anyone — not even by taking its own keys for the others'."""
+    plant, agent2, agent3 = AUTH.auth("plant"), AUTH.auth("agent/2"), AUTH.auth("agent/3")
+    orchestrator = AUTH.auth("orchestrator")
+    state = wire.encode_state(2, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=plant)
+    assert wire.decode_state(state, 2, LIMITS, auth=agent3).k == 7
+    assert wire.decode_state(state, 2, LIMITS, auth=orchestrator).k == 7
+    assert reason(state, lambda p: wire.decode_state(p, 2, LIMITS, auth=agent2)) == FORGED
+    with pytest.raises(ValueError):  # agent 2 cannot tag as the plant …
+        wire.encode_state(2, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=agent2)
+    # … and a state "from the plant" made with every key agent 2 holds or can derive (its
+    # own keys, the keys sent to it) passes nobody but agent 2 itself.
+    mine = AUTH.credentials("agent/2")
+    rogue = wire.Credentials(
+        "plant",
+        mine.receive,
+        {
+            name: wire.pair_key(mine.receive, "plant") if name == "agent/2" else key
+            for name, key in {**mine.send, "agent/3": mine.receive}.items()
+        },
+    )
+    fake = wire.encode_state(2, 3, 7, np.ones(3), 2.0, np.zeros(2), auth=wire.Auth(rogue, RUN))
+    for auth in (agent3, orchestrator, AUTH.auth("watch")):
+        assert reason(fake, lambda p, a=auth: wire.decode_state(p, 2, LIMITS, auth=a)) == FORGED
+    cmd = wire.encode_cmd(
+        2, 3, 7, np.zeros(2), solve_ms=1, residual=0, status="solved", auth=wire.Auth(
+            wire.Credentials("agent/3", mine.receive, mine.send), RUN
+        )
+    )  # agent 2's keys, agent 3's name
+    assert reason(cmd, lambda p: wire.decode_cmd(p, 2, LIMITS, auth=plant)) == FORGED
+    control = wire.encode_control(0, wire.STOP, auth=orchestrator)
+    assert wire.decode_control(control, auth=agent2).command == wire.STOP
+    with pytest.raises(ValueError):
+        wire.encode_control(0, wire.STOP, auth=agent2)
+
+
+def test_the_relay_tag_tells_the_plants_copy_from_a_republished_original() -> None:
+    plant, agent3 = AUTH.auth("plant"), AUTH.auth("agent/3")
+    plan = wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH.auth("agent/2"))
+    key = AUTH.keys.radio(2, 1)
+    tag = wire.relay_tag(key, plan, 2, auth=plant)
+    wire.check_relay(key, plan, tag, auth=agent3)
+    for copy, where in ((None, key), (tag, AUTH.keys.radio(2, 0)), (bytes(16), key)):
+        with pytest.raises(Rejected) as exc:
+            wire.check_relay(where, plan, copy, auth=agent3)
+        assert exc.value.reason == FORGED
 
 
 def test_join_round_trips() -> None:
@@ -659,18 +733,31 @@ def test_well_formed_nonsense_never_gets_past_the_validator(
 
 
 def test_a_tag_made_as_docs_protocol_md_says_is_the_encoders_tag() -> None:
-    """§4.9 by hand: the map with `mac` = 16 zero bytes last, packed; HMAC-SHA256 of the
-    origin key, a zero byte and the packed bytes before the tag, first 16 bytes."""
+    """§4.9 by hand: the map with `mac` = the block of zero bytes last, packed; per
+    receiver r (ids ascending) its id and HMAC-SHA256 under K(sender → r) of the origin key,
+    a zero byte and the packed bytes before the block, first 16 bytes; then the count."""
     import hashlib
     import hmac
 
-    key = bytes(range(32))
+    def derive(secret: bytes, label: bytes, name: str) -> bytes:
+        return hmac.new(secret, label + b"\0" + name.encode(), hashlib.sha256).digest()
+
+    master = bytes(range(32))
     body = {"v": 1, "type": "plan", "sender": "agent/2", "q": 3, "k": 7}
     body.update(rho=[float(v) for v in range(11)], x=[0.0, 0.0, 0.0], initial=False)
-    packed = msgpack.packb({**body, "mac": bytes(16)}, use_bin_type=True)
-    assert packed[-22:-16] == bytes.fromhex("a36d6163c410")
-    origin = b"ildmpc/run-7/robot/2/plan"
-    tag = hmac.new(key, origin + b"\0" + packed[:-16], hashlib.sha256).digest()[:16]
-    by_hand = packed[:-16] + tag
-    assert by_hand == wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH)
-    assert wire.decode_plan(by_hand, 1, LIMITS, auth=AUTH).k == 7
+    # agent 2's plan goes to the plant (id 2^32 − 2) and, here, agents 1, 3, 4, 5.
+    receivers = [(1, "agent/1"), (3, "agent/3"), (4, "agent/4"), (5, "agent/5")]
+    receivers.append((0xFFFFFFFE, "plant"))
+    size = len(receivers) * 20 + 2
+    packed = msgpack.packb({**body, "mac": bytes(size)}, use_bin_type=True)
+    assert packed[-size - 6 : -size] == bytes.fromhex("a36d6163c4") + bytes([size])
+    signed, origin = packed[:-size], b"ildmpc/run-7/robot/2/plan"
+    block = b""
+    for number, name in receivers:
+        pair = derive(derive(master, b"ildmpc receive", name), b"ildmpc pair", "agent/2")
+        tag = hmac.new(pair, origin + b"\0" + signed, hashlib.sha256).digest()[:16]
+        block += number.to_bytes(4, "big") + tag
+    by_hand = signed + block + len(receivers).to_bytes(2, "big")
+    made = wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH.auth("agent/2"))
+    assert by_hand == made
+    assert wire.decode_plan(by_hand, 1, LIMITS, auth=AUTH.auth("agent/4")).k == 7
