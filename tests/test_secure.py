@@ -73,12 +73,12 @@ def client(endpoint: str, base: Path | None = None) -> zenoh.Session:
 class Rogue:
     """A client of an open router, without the run key, that attacks every key of a run."""
 
-    OTHER = wire.Auth(bytes(range(7, 39)), "rogue")  # a key that is not the run's
+    OTHER = wire.Dealer(bytes(range(7, 39)), "rogue", 5)  # a master key that is not the run's
 
     def __init__(self, session: zenoh.Session, run_id: str, n: int, samples: int) -> None:
         self.s, self.n = session, n
         self.keys = wire.Keys(run_id)
-        self.other = wire.Auth(bytes(range(7, 39)), run_id)  # another key, the same run
+        self.other = wire.Dealer(bytes(range(7, 39)), run_id, n)  # another key, the same run
         self.limits = wire.Limits(n, samples, 10, 2.0)
         self.captured: dict[str, bytes] = {}  # key → the newest authentic message on it
         self.lock = threading.Lock()
