@@ -181,13 +181,13 @@ class Agent:
             self.handle(event)
         return self.orchestrator_seen
 
-    def _check_relayed(self, key: str, payload: bytes, relay: bytes | None | bool) -> None:
+    def _check_relayed(self, key: str, payload: bytes, relay: bytes | bool | None) -> None:
         """With the relay, a copy on a radio key counts only with the plant's relay tag
         (`relay`; False: not a radio key's copy, e.g. the state in a join reply)."""
         if self.relay and relay is not False:
             check_relay(key, payload, relay if isinstance(relay, bytes) else None)
 
-    def _on_state(self, key: str, payload: bytes, relay: bytes | None | bool = None) -> None:
+    def _on_state(self, key: str, payload: bytes, relay: bytes | bool | None = None) -> None:
         try:
             self._check_relayed(key, payload, relay)
             msg = decode_state(payload, self.robot, self.limits)

@@ -388,7 +388,9 @@ class Auth:
             if not self._tags_as(sender):
                 raise ValueError(f"{self.identity} cannot tag a message of {sender}")
             receivers = sorted(self.audience(kind, sender, robot), key=receiver_id)
-            plan = [(receiver_id(r).to_bytes(4, "big"), self._send_mac(sender, r)) for r in receivers]
+            plan = [
+                (receiver_id(r).to_bytes(4, "big"), self._send_mac(sender, r)) for r in receivers
+            ]
             self._plans[(kind, sender, robot)] = plan
         size = len(plan) * ENTRY_BYTES + 2
         body.pop("mac", None)
@@ -483,11 +485,11 @@ class Dealer(Auth):
             )
         self.master = master
         self.robots = robots
-        self.plan_receivers = plan_receivers or (
-            lambda j: [i for i in range(robots) if i != j]
+        self.plan_receivers = plan_receivers or (lambda j: [i for i in range(robots) if i != j])
+        super().__init__(
+            Credentials(ORCHESTRATOR, receive_secret(master, ORCHESTRATOR), {}), run_id
         )
-        super().__init__(Credentials(ORCHESTRATOR, receive_secret(master, ORCHESTRATOR), {}), run_id)
-        self._receives = {name: receive_secret(master, name) for name in identities(robots)}
+        self._receives: dict[str, bytes] = {}  # identity → its receiving secret, as needed
         self._pairs: dict[tuple[str, str], Any] = {}
 
     def credentials(self, identity: str) -> Credentials:

@@ -45,11 +45,11 @@ from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
     PLAN,
+    PLANT,
     RANGE,
     STALE,
     START,
     Keys,
-    PLANT,
     Limits,
     Rejected,
     Rejections,

@@ -477,9 +477,14 @@ def test_one_process_credentials_check_what_is_sent_to_it_and_tag_only_as_itself
     for auth in (agent3, orchestrator, AUTH.auth("watch")):
         assert reason(fake, lambda p, a=auth: wire.decode_state(p, 2, LIMITS, auth=a)) == FORGED
     cmd = wire.encode_cmd(
-        2, 3, 7, np.zeros(2), solve_ms=1, residual=0, status="solved", auth=wire.Auth(
-            wire.Credentials("agent/3", mine.receive, mine.send), RUN
-        )
+        2,
+        3,
+        7,
+        np.zeros(2),
+        solve_ms=1,
+        residual=0,
+        status="solved",
+        auth=wire.Auth(wire.Credentials("agent/3", mine.receive, mine.send), RUN),
     )  # agent 2's keys, agent 3's name
     assert reason(cmd, lambda p: wire.decode_cmd(p, 2, LIMITS, auth=plant)) == FORGED
     control = wire.encode_control(0, wire.STOP, auth=orchestrator)
