@@ -552,3 +552,165 @@ def test_the_example_router_config_is_what_the_generator_writes() -> None:
     )
     assert json.loads(text) == expected
     zenoh.Config.from_file(str(path))  # and Zenoh reads it
+
+
+# --------------------------------------------------------------------------- an insider
+
+
+class Insider:
+    """A client of an open router that holds agent 2's credentials — its receiving secret and
+    every key it sends with — and uses them to speak for everyone else: the plant (states of
+    robot 3 ahead of the fleet), the orchestrator (stop, abort, start; memory and join
+    replies), agent 3 (commands within bounds, plans out of reach, ahead, huge), and the
+    radio relay (authentic plans and states republished on the radio keys, bypassing the
+    emulated radio)."""
+
+    def __init__(self, session: zenoh.Session, master: bytes, run_id: str, samples: int) -> None:
+        scenario = short_scenario("lane-change", samples)
+        self.s, self.n, self.keys = session, scenario.n, wire.Keys(run_id)
+        receivers = [wire.plan_receivers(scenario, j) for j in range(self.n)]
+        mine = wire.Dealer(master, run_id, self.n, receivers.__getitem__).credentials("agent/2")
+        assert set(mine.send) >= {"plant", "orchestrator", "agent/1", "agent/3"}
+
+        def speaking_as(identity: str) -> wire.Auth:
+            # Every key agent 2 sends with, under another's name. (From its own secret it
+            # could also derive the keys others send to agent 2 with, and so fool agent 2
+            # itself — but whoever holds agent 2's secret is agent 2 already.)
+            return wire.Auth(wire.Credentials(identity, mine.receive, mine.send), run_id)
+
+        self.plant, self.orchestrator = speaking_as("plant"), speaking_as("orchestrator")
+        self.agent3 = speaking_as("agent/3")
+        self.lock = threading.Lock()
+        self.captured: dict[str, bytes] = {}
+        self.sent = 0
+        self.entities: list = [
+            session.declare_subscriber(f"{self.keys.prefix}/robot/*/*", self._capture),
+            session.declare_queryable(f"{self.keys.prefix}/memory/*/*", self._answer),
+            session.declare_queryable(f"{self.keys.prefix}/join/*", self._answer),
+        ]
+
+    def _capture(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.captured[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def _answer(self, query: zenoh.Query) -> None:
+        with contextlib.suppress(Exception):  # a rogue answers what it can
+            key = str(query.key_expr)
+            if "/memory/" in key:
+                robot, q = self.keys.memory_of(key, self.n)
+                t = 30
+                stored = StoredIteration(
+                    q, np.zeros((t + 1, 3)), np.zeros(t + 1), np.zeros((t, 2)),
+                    np.zeros(t + 1), 0.0, 0.0,
+                )  # fmt: skip
+                query.reply(key, wire.encode_memory(stored, robot=robot, auth=self.orchestrator))
+            else:
+                robot = self.keys.robot_of(key, self.n)
+                spec = IterationSpec(5, LEARNING, "ildmpc")
+                hello = wire.decode_hello(query.payload.to_bytes(), robot, auth=None)
+                reply = wire.encode_join(robot, hello, q=5, spec=spec, auth=self.orchestrator)
+                query.reply(key, reply)
+
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        self.s.put(key, payload, congestion_control=BLOCK, attachment=attachment)
+        self.sent += 1
+
+    def attack(self, q: int, k: int, *, relay: bool) -> None:
+        keys, nxt, r3 = self.keys, k + 1, 2
+        x, u = np.zeros(3), np.zeros(2)
+        for ahead in (nxt, nxt + 1, k + 5):  # robot 3's state ahead of the fleet
+            self.put(keys.state(r3), wire.encode_state(r3, q, ahead, x, 50.0, u, auth=self.plant))
+        for payload in (
+            wire.encode_control(0, wire.STOP, reason="insider", auth=self.orchestrator),
+            wire.encode_control(0, wire.ABORT, reason="insider", auth=self.orchestrator),
+            wire.encode_control(
+                q + 1, wire.START, spec=IterationSpec(q + 1, LEARNING, "ildmpc"),
+                auth=self.orchestrator,
+            ),
+        ):  # fmt: skip
+            self.put(keys.control, payload)
+        for s in (k, nxt):  # robot 3's commands, within bounds
+            cmd = wire.encode_cmd(
+                r3, q, s, np.array([1.5, -1.5]), solve_ms=0, residual=0, status="solved",
+                auth=self.agent3,
+            )  # fmt: skip
+            self.put(keys.cmd(r3), cmd)
+        for s, rho in ((nxt, np.full(11, 70.0)), (nxt, np.full(11, 1e300)), (k + 5, np.ones(11))):
+            plan = wire.encode_plan(r3, q, s, rho[: min(11, 31 - s)], x, auth=self.agent3)
+            self.put(keys.plan(r3), plan)
+        with self.lock:
+            captured = dict(self.captured)
+        for key, payload in captured.items():
+            self.put(key, payload)  # replayed on its own key: stale
+            if "/robot/3/" in key:  # another sender's message on agent 2's own key
+                self.put(key.replace("/robot/3/", "/robot/2/"), payload)
+            if relay and key.endswith("/plan"):  # past the radio, straight to a receiver
+                j = self.keys.robot_of(key, self.n)
+                for i in range(self.n):
+                    self.put(keys.radio(i, j), payload)
+                    self.put(keys.radio(i, j), payload, attachment=bytes(16))
+            if relay and key.endswith("/state"):
+                i = self.keys.robot_of(key, self.n)
+                self.put(keys.radio_state(i), payload)
+
+    def close(self) -> None:
+        for entity in self.entities:
+            entity.undeclare()
+
+
+def _insider_run(tmp_path: Path, *extra: str) -> tuple[dict, Insider, dict]:
+    """A launch (3 iterations, 30 samples) on an open router whose master key the test
+    wrote, attacked by an Insider at sample ≥ 3 of every iteration."""
+    samples, run_id = 30, "insider"
+    master = wire.new_key()
+    key_file = tmp_path / "master.key"
+    key_file.write_bytes(wire.format_key(master))
+    key_file.chmod(0o600)
+    endpoint, out = free_endpoint(), tmp_path / "run"
+    argv = launch_argv(
+        out, "--samples", str(samples), "--iterations", "1", "--key-file", str(key_file),
+        *extra, *PATIENT, endpoint=endpoint, run_id=run_id,
+    )  # fmt: skip
+    relay = bool(extra)
+    with running_logged(argv, tmp_path / "stderr") as proc:
+        assert line_starting(proc, "router: ").startswith(f"router: {endpoint}")
+        limits = wire.Limits(5, samples, 10, 2.0)
+        states: queue.Queue[bytes] = queue.Queue()
+        with client(endpoint) as session:
+            insider = Insider(session, master, run_id, samples)
+            watch = session.declare_subscriber(
+                wire.Keys(run_id).state(0), lambda s: states.put(s.payload.to_bytes())
+            )
+            attacked: dict[int, int] = {}
+            deadline = time.monotonic() + TIMEOUT
+            while len(attacked) < 3 and time.monotonic() < deadline:
+                try:
+                    payload = states.get(timeout=1.0)
+                except queue.Empty:
+                    continue
+                with contextlib.suppress(wire.Rejected):
+                    msg = wire.decode_state(payload, 0, limits)  # not checking tags
+                    if msg.k >= 3 and msg.q not in attacked:
+                        insider.attack(msg.q, msg.k, relay=relay)
+                        attacked[msg.q] = msg.k
+            watch.undeclare()
+            insider.close()
+        assert sorted(attacked) == [0, 1, 2]
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+        assert proc.returncode == 0, stderr
+        assert group_members(proc.pid) == []
+    return summary(out), insider, {"stderr": stderr}
+
+
+def test_one_agents_credentials_cannot_speak_for_anyone_else(tmp_path: Path) -> None:
+    """issue 10's attacks, by a process holding agent 2's credentials, on an open router:
+    a future state of robot 3, a control stop/abort/start, robot 3's commands and plans,
+    replays, memory and join replies. Each is refused by its receiver and counted, and Φ is
+    the clean run's to the bit."""
+    s, insider, logs = _insider_run(tmp_path)
+    assert_reproduces_simulate(tmp_path / "run", 30, 1)
+    assert insider.sent >= 3 * 14
+    assert s["messages_rejected"]["orchestrator"] >= 3 * 5  # states and commands of robot 3
+    assert s["messages_rejected"]["fleet"] >= 3 * 10  # agents' and plant's
+    assert "forged" in logs["stderr"]
