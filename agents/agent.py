@@ -53,14 +53,17 @@ from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
-from ildmpc.plans import NeighbourPlan
+from ildmpc.plans import NeighbourPlan, out_of_reach
 from ildmpc.radio import OwnState, decide
 from ildmpc.scenario import Scenario
 from ildmpc.wire import (
+    CONFLICT,
+    RANGE,
     STALE,
     START,
     Keys,
     Limits,
+    PlanMsg,
     Rejected,
     Rejections,
     StateMsg,
@@ -130,10 +133,16 @@ class Agent:
         self.next_k = 0  # the next sample to solve
         self.state: StateMsg | None = None
         self.state_seen: tuple[int, int] | None = None
+        self.state_bytes = b""  # the accepted state of state_seen, as sent
         # Plans received per source robot by their order (q, s) (s = −1: initial plan),
         # and the newest order seen; older arrivals are stale.
         self.buffer: dict[int, dict[tuple[int, int], NeighbourPlan]] = {j: {} for j in self.sources}
         self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.sources)
+        self.plan_bytes: dict[int, bytes] = {}  # the accepted plan of that order, as sent
+        # Per source robot, the most its ρ can move per sample beyond its rate: ‖C‖₁·u_max.
+        self.reach = {
+            j: float(np.abs(scenario.robots[j].C).sum()) * scenario.u_max for j in self.sources
+        }
         self.used: dict[int, NeighbourPlan] = dict(self.defaults)  # the plan last used
         self.deadline: Deadline | None = None
         self.done = False
@@ -192,11 +201,13 @@ class Agent:
             self._check_relayed(key, payload, relay)
             msg = decode_state(payload, self.robot, self.limits)
             if not newer(msg.q, msg.k, self.state_seen) or msg.q < self.q:
+                if (msg.q, msg.k) == self.state_seen and payload != self.state_bytes:
+                    raise Rejected(CONFLICT, f"a second, different state ({msg.q}, {msg.k})")
                 raise Rejected(STALE, f"state ({msg.q}, {msg.k}) after {self.state_seen}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.state, self.state_seen = msg, (msg.q, msg.k)
+        self.state, self.state_seen, self.state_bytes = msg, (msg.q, msg.k), payload
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
 
@@ -216,12 +227,36 @@ class Agent:
             msg = decode_plan(payload, j, self.limits)
             order = msg.order
             if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
+                if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
+                    raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
                 raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
+            self._check_plan(msg)
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.plan_seen[j] = order
+        self.plan_seen[j], self.plan_bytes[j] = order, payload
         self.buffer[j][order] = NeighbourPlan(msg.k, np.array(msg.rho), self.rates[j])
+
+    def _check_plan(self, msg: PlanMsg) -> None:
+        """Rejected(range) for a plan made ahead of this agent's clock — every state up to
+        the sample before it (with the relay: every tick up to it) reaches us first — or
+        one its robot cannot follow from ρ(0) with |U| ≤ u_max (docs/protocol.md §5)."""
+        if msg.q > self.q + 1 or (msg.q == self.q + 1 and not msg.initial):
+            raise Rejected(RANGE, f"plan {msg.order} ahead of iteration {self.q}")
+        seen = self.tick_seen if self.relay else self.state_seen
+        clock = seen[1] if seen is not None and seen[0] == msg.q else -1
+        if msg.q == self.q and not msg.initial and msg.k > clock + 1:
+            raise Rejected(RANGE, f"plan {msg.order} ahead of this agent's sample {clock}")
+        spec = self.scenario.robots[msg.robot]
+        why = out_of_reach(
+            np.asarray(msg.rho),
+            msg.k,
+            rho0=spec.rho0,
+            rate=spec.rho_rate,
+            step=self.reach[msg.robot],
+        )
+        if why is not None:
+            raise Rejected(RANGE, f"plan {msg.order} of robot {msg.robot + 1}: {why}")
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:

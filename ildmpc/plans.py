@@ -36,3 +36,27 @@ def predict(plan: NeighbourPlan, k: int, length: int) -> FloatArray:
     last = len(plan.rho) - 1
     inside = np.clip(t, 0, last)
     return plan.rho[inside] + np.maximum(t - last, 0) * plan.rate
+
+
+# Slack for a solver's constraint tolerance (OSQP's are ~1e-3): only gross violations count.
+REACH_SLACK = 1e-2
+
+
+def out_of_reach(rho: FloatArray, k: int, *, rho0: float, rate: float, step: float) -> str | None:
+    """Why a plan ρ(k|k) … ρ(k+N|k) of a robot is not one it could follow, or None.
+
+    From ρ(0) = rho0, ρ(t+1) = ρ(t) + C U(t) + rate with |U| ≤ u_max per component, so
+    |ρ(t) − rho0 − t·rate| ≤ t·step and |ρ(t+1) − ρ(t) − rate| ≤ step, step = ‖C‖₁·u_max
+    (the path parameter is not disturbed: `ildmpc.model.LinearModel.step`, `Plant.step`)."""
+    values = np.asarray(rho, dtype=float)
+    t = np.arange(k, k + len(values))
+    window = t * step + REACH_SLACK * (1 + t)
+    off = np.abs(values - rho0 - t * rate) > window
+    if off.any():
+        s = int(t[np.argmax(off)])
+        return f"ρ({s}) is beyond what the robot can reach from ρ(0) = {rho0:g} by sample {s}"
+    steps = np.abs(np.diff(values) - rate) > step + REACH_SLACK
+    if steps.any():
+        s = int(t[np.argmax(steps)])
+        return f"ρ({s}) → ρ({s + 1}) is a step no input within ±u_max makes"
+    return None

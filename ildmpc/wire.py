@@ -65,8 +65,9 @@ SHAPE = "shape"  # an array of the wrong length
 NON_FINITE = "non-finite"  # NaN or ±inf where a number is expected
 RANGE = "range"  # q, k, an input or a count outside what the run allows
 STALE = "stale"  # not newer than what the receiver already has
-FORGED = "forged"  # no tag, or not the tag the run's key gives (authentication on)
-REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE, FORGED)
+FORGED = "forged"  # no tag, or not the tag its sender makes for this receiver
+CONFLICT = "conflict"  # a second, different message where the first one counts (same q, k)
+REASONS = (MALFORMED, VERSION, MISADDRESSED, SHAPE, NON_FINITE, RANGE, STALE, FORGED, CONFLICT)
 
 _RUN_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
