@@ -6,15 +6,17 @@
   agent when the first state of sample K of iteration Q reaches the orchestrator (for
   experiments and tests; q counts every iteration of the schedule, initial runs too);
 - `--lease MS`: the agents' Zenoh lease (a hung agent is dead after about this);
-- `--key-file FILE`: the run's message-authentication key (default: a fresh random one,
-  handed to the children on a pipe; a file for agents on other hosts);
+- `--key-file FILE`: the run's master key (default: a fresh random one), from which the
+  orchestrator derives each process's own credentials and hands each child only its own,
+  on a pipe (docs/protocol.md §4.9);
 - `--secure`: a locked-down router with per-run credentials and access control
   (fleetlink/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
 - `--deployment DIR`: a locked-down deployment written by `python -m fleetlink.secure`
-  (router config, credentials, run key, run id) — the multi-host setup of deploy/README.md;
+  (router config, credentials, master key, run id) — the multi-host setup of deploy/README.md;
 - `--remote-agents ROBOTS` (or `--remote`): robots whose agents run on other hosts
   (deploy/README.md): not started here; the run waits for them to join, and for a dead one
-  to come back.
+  to come back. Only with `--deployment` (with its keys): a remote agent's credentials
+  (`robot<i>.keys`) must exist before the run.
 
 Also what `resume` needs: the launch options as run metadata (`launch_options`).
 """
@@ -136,6 +138,11 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             "--remote-agents with --secure: remote agents need their credentials before the run; "
             "write one with python -m fleetlink.secure and give --deployment"
         )
+    if args.remote and args.deployment is None:
+        raise BadInput(
+            "--remote-agents: a remote agent needs its own credentials before the run; write "
+            "a deployment with python -m fleetlink.secure and give --deployment"
+        )
     if args.deployment is not None:
         if args.secure or args.zenoh_config is not None:
             raise BadInput(
@@ -158,6 +165,11 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
         config.child_configs = dict(deployment.clients)
         if args.key_file is None and deployment.key_file is not None:
             args.key_file = deployment.key_file
+        if args.remote and (deployment.key_file is None or args.key_file != deployment.key_file):
+            raise BadInput(
+                "--remote-agents: the remote agents' credentials come from the deployment's "
+                "master key: give a deployment written with its keys, and no other --key-file"
+            )
     config.remote = tuple(robot - 1 for robot in args.remote)
     config.faults = faults
     config.max_restarts = args.max_restarts
