@@ -481,6 +481,7 @@ class Agent:
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
+        rejected = self.rejections.take_by_reason()
         self.cmd_pub.put(
             encode_cmd(
                 self.robot,
@@ -491,8 +492,9 @@ class Agent:
                 residual=0.0 if result is None else result.terminal_residual,
                 status=decision.status,
                 stale=stale,
-                rejected=self.rejections.take(),
+                rejected=sum(rejected.values()),
                 predicted=predicted,
+                rejected_by=rejected,
             )
         )
         self.next_k = k + 1

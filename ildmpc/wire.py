@@ -642,6 +642,7 @@ class StateMsg:
     rejected: int  # messages on robot i's keys the plant rejected since its last state of i
     # What robot i's radio links lost or delayed since the last state of i (relay only).
     radio: dict[str, int] = field(default_factory=dict)
+    rejected_by: dict[str, int] = field(default_factory=dict)  # `rejected` per reason
 
 
 @dataclass(frozen=True, slots=True)
@@ -658,6 +659,7 @@ class CmdMsg:
     stale: int  # neighbour plans that were late for this sample (each shifted instead)
     rejected: int  # messages the agent rejected since its previous cmd
     predicted: bool = False  # its state for k had not reached it: it acted on its prediction
+    rejected_by: dict[str, int] = field(default_factory=dict)  # `rejected` per reason
 
 
 @dataclass(frozen=True, slots=True)
@@ -749,6 +751,7 @@ def encode_state(
     held: bool = False,
     rejected: int = 0,
     radio: Mapping[str, int] | None = None,
+    rejected_by: Mapping[str, int] | None = None,
     auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(STATE, PLANT, q, k)
@@ -761,6 +764,8 @@ def encode_state(
     )
     if radio:
         body["radio"] = {str(name): int(v) for name, v in radio.items()}
+    if rejected_by:
+        body["rejected_by"] = {str(name): int(v) for name, v in rejected_by.items() if v}
     return _out(body, auth, lambda keys: keys.state(robot))
 
 
@@ -776,6 +781,7 @@ def encode_cmd(
     stale: int = 0,
     rejected: int = 0,
     predicted: bool = False,
+    rejected_by: Mapping[str, int] | None = None,
     auth: Auth | None = None,
 ) -> bytes:
     body = _envelope(CMD, agent_name(robot), q, k)
@@ -789,6 +795,8 @@ def encode_cmd(
     )
     if predicted:
         body["predicted"] = True
+    if rejected_by:
+        body["rejected_by"] = {str(name): int(v) for name, v in rejected_by.items() if v}
     return _out(body, auth, lambda keys: keys.cmd(robot))
 
 
@@ -1014,6 +1022,18 @@ def _str(body: dict[str, Any], name: str, *, default: str | None = None) -> str:
     return value
 
 
+def _counts(body: dict[str, Any], name: str) -> dict[str, int]:
+    """An optional map of ≤ 16 named counts (radio, rejected_by)."""
+    counts = body.get(name, {})
+    if type(counts) is not dict or len(counts) > 16:
+        raise Rejected(MALFORMED, f"{name}: not a map of ≤ 16 counts")
+    for key in counts:
+        if type(key) is not str or len(key) > 32:
+            raise Rejected(MALFORMED, f"{name}: a key that is not a short string")
+        _int(counts, key, 0, 1 << 31)
+    return counts
+
+
 def _qk(body: dict[str, Any], k_max: int) -> tuple[int, int]:
     return _int(body, "q", 0, 1 << 31), _int(body, "k", 0, k_max)
 
@@ -1026,13 +1046,7 @@ def decode_state(
     held = body.get("held")
     if type(held) is not bool:
         raise Rejected(MALFORMED, "held: not a boolean")
-    radio = body.get("radio", {})
-    if type(radio) is not dict or len(radio) > 16:
-        raise Rejected(MALFORMED, "radio: not a map of ≤ 16 counts")
-    for name in radio:
-        if type(name) is not str or len(name) > 32:
-            raise Rejected(MALFORMED, "radio: a key that is not a short string")
-        _int(radio, name, 0, 1 << 31)
+    radio = _counts(body, "radio")
     return StateMsg(
         robot,
         q,
@@ -1043,6 +1057,7 @@ def decode_state(
         held,
         _int(body, "rejected", 0, 1 << 31),
         radio,
+        _counts(body, "rejected_by"),
     )
 
 
@@ -1070,6 +1085,7 @@ def decode_cmd(payload: bytes, robot: int, limits: Limits, *, auth: Auth | None 
         _int(body, "stale", 0, limits.robots),
         _int(body, "rejected", 0, 1 << 31),
         predicted,
+        _counts(body, "rejected_by"),
     )
 
 
@@ -1211,13 +1227,13 @@ class Rejections:
         self.log = logger or log
         self.by_reason: Counter[str] = Counter()
         self.total = 0
-        self._pending = 0
+        self._pending: Counter[str] = Counter()  # per reason, since the previous take
         self._logged: set[tuple[str, str]] = set()
 
     def add(self, key: str, exc: Rejected) -> None:
         self.by_reason[exc.reason] += 1
         self.total += 1
-        self._pending += 1
+        self._pending[exc.reason] += 1
         if (key, exc.reason) not in self._logged:
             self._logged.add((key, exc.reason))
             self.log.warning(
@@ -1230,5 +1246,9 @@ class Rejections:
 
     def take(self) -> int:
         """Rejections since the previous take (for the next report)."""
-        pending, self._pending = self._pending, 0
+        return sum(self.take_by_reason().values())
+
+    def take_by_reason(self) -> dict[str, int]:
+        """Rejections per reason since the previous take (for the next report)."""
+        pending, self._pending = dict(self._pending), Counter()
         return pending

@@ -59,6 +59,7 @@ from ildmpc.simulate import RunResult
 from ildmpc.wire import (
     ABORT,
     CMD,
+    CONFLICT,
     ORCHESTRATOR,
     PLANT,
     RANGE,
@@ -227,9 +228,11 @@ class _Collector:
         self.predicted = [0] * n
         self.radio: list[Counter[str]] = [Counter() for _ in range(n)]
         self.rejected = [0] * n
+        self.rejected_by: Counter[str] = Counter()  # what the fleet rejected, per reason
         self.states_left = n * (t + 1)
         self.cmds_left = n * t
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
+        self.cmd_bytes: list[dict[int, bytes]] = [{} for _ in range(n)]  # accepted, by k
 
     def settle_cmd(self, i: int, k: int) -> None:
         if not self.cmd_done[i, k]:
@@ -291,6 +294,7 @@ class Fleet:
         # robot → the fault sent to its agent, and when
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
+        self.rejected_by: dict[int, Counter[str]] = {}  # per iteration: the fleet's, per reason
         self._on_event: Callable[[str], None] = lambda text: None
 
     # ------------------------------------------------------------------ the run
@@ -320,6 +324,7 @@ class Fleet:
                 self._wait_until_up(f"before iteration {spec.q}")
                 it = self._run_iteration(spec)
                 self.store.save_iteration(it)
+                self.store.set_meta(messages_rejected_by_reason=self.rejections_by_reason())
                 result.iterations.append(it)
                 on_iteration(it)
             result.converged = schedule.converged(result.iterations)
@@ -335,6 +340,14 @@ class Fleet:
         """Wall time of each lockstep sample: plant's states for k in → every state k+1 in
         at the orchestrator (which includes every command for k reaching the plant)."""
         return self._sample_ms
+
+    def rejections_by_reason(self) -> dict[str, dict[str, int]]:
+        """Every rejection of the run so far, per reason: the orchestrator's own and the
+        fleet's (what the agents and the plant reported)."""
+        fleet: Counter[str] = Counter()
+        for counts in self.rejected_by.values():
+            fleet.update(counts)
+        return {"orchestrator": dict(self.rejections.by_reason), "fleet": dict(fleet)}
 
     def restarts_in(self, q: int) -> list[int]:
         """Restarts per robot (0-based index) during iteration q."""
@@ -698,6 +711,7 @@ class Fleet:
         finally:
             self._running, self._sample = None, None
         it = Iteration(q, spec.kind, spec.controller, col.trajectories(), params=dict(spec.params))
+        self.rejected_by[q] = col.rejected_by
         log.info("iteration %d collected in %.2f s", q, time.perf_counter() - started)
         return it.evaluate(self.scenario)
 
@@ -721,6 +735,8 @@ class Fleet:
             msg = decode_state(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_state[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and (msg.x != list(col.x[i, msg.k]) or msg.rho != col.rho[i, msg.k]):
+                    reason = CONFLICT  # the first authentic state of (q, k) is the one
                 raise Rejected(reason, f"state ({msg.q}, {msg.k}) during iteration {q}")
         except Rejected as exc:
             self.rejections.add(key, exc)
@@ -736,6 +752,7 @@ class Fleet:
             if msg.held:
                 col.settle_cmd(i, k - 1)  # the plant held: a command for k − 1 never counts
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
         col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         latest = col.latest[i]
         if latest is None or k > latest[0]:
@@ -748,12 +765,15 @@ class Fleet:
             msg = decode_cmd(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_cmd[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and col.got_cmd[i, msg.k] and payload != col.cmd_bytes[i].get(msg.k):
+                    reason = CONFLICT  # the first authentic command of (q, k) is the one
                 raise Rejected(reason, f"command ({msg.q}, {msg.k}) during iteration {q}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
         k = msg.k
         col.got_cmd[i, k] = True
+        col.cmd_bytes[i][k] = payload
         col.settle_cmd(i, k)
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
@@ -761,6 +781,7 @@ class Fleet:
         col.stale[i] += msg.stale
         col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
 
     # ------------------------------------------------------------------ the end
 

@@ -330,6 +330,7 @@ def run(args: argparse.Namespace) -> int:
             "orchestrator": fleet.rejections.total,
             "fleet": int(sum(r.messages_rejected for it in result.iterations for r in it.robots)),
         },
+        messages_rejected_by_reason=fleet.rejections_by_reason(),
         radio=None if radio is None else radio.as_dict(),
         command_delays=list(config.command_delays) or None,
         restarts=restart_summary(fleet),
@@ -341,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for entry, it in zip(summary["iterations"], result.iterations, strict=True):
         entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
+        entry["messages_rejected_by_reason"] = dict(fleet.rejected_by.get(it.q, {}))
         entry["restarts"] = fleet.restarts_in(it.q)
     path = write_summary(out, summary)
     console.print(phi_table(result.iterations, f"{scenario.name}: {config.controller} (launch)"))

@@ -20,6 +20,7 @@ import logging
 import sys
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -92,7 +93,8 @@ class PlantEmulator:
         self.realtime = realtime
         self.plant = Plant(scenario)
         self.rejections = Rejections("plant", log)
-        self.rejected = [0] * self.n  # per robot, since its last state message
+        # Per robot and reason, since its last state message.
+        self.rejected: list[Counter[str]] = [Counter() for _ in range(self.n)]
         self.state_pubs = [
             session.declare_publisher(keys.state(i), congestion_control=_BLOCK)
             for i in range(self.n)
@@ -162,9 +164,10 @@ class PlantEmulator:
             self.done = True
 
     def _reject(self, key: str, exc: Rejected, robot: int | None = None) -> None:
+        """Count it for the robot concerned; what names no robot (control, a key naming no
+        robot of the run) goes with robot 1's next state (docs/protocol.md §4.2)."""
         self.rejections.add(key, exc)
-        if robot is not None:
-            self.rejected[robot] += 1
+        self.rejected[0 if robot is None else robot][exc.reason] += 1
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -297,7 +300,7 @@ class PlantEmulator:
         x, rho = self.plant.x, self.plant.rho
         payloads = []
         for i, pub in enumerate(self.state_pubs):
-            rejected, self.rejected[i] = self.rejected[i], 0
+            rejected, self.rejected[i] = self.rejected[i], Counter()
             radio = relay.medium.take_counts(i) if relay is not None else None
             payload = encode_state(
                 i,
@@ -307,8 +310,9 @@ class PlantEmulator:
                 rho[i],
                 self.applied[i],
                 held=self.held[i],
-                rejected=rejected,
+                rejected=rejected.total(),
                 radio=radio,
+                rejected_by=rejected,
             )
             pub.put(payload)
             payloads.append(payload)

@@ -19,6 +19,7 @@ import stat
 import subprocess
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import msgpack
@@ -44,6 +45,7 @@ from fleetlink.session import free_endpoint, zenoh_config
 from ildmpc import wire
 from ildmpc.iteration import IterationSpec
 from ildmpc.memory import LEARNING, StoredIteration
+from ildmpc.radio import radio_from_dict, simulate_radio
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
 
@@ -711,6 +713,27 @@ def test_one_agents_credentials_cannot_speak_for_anyone_else(tmp_path: Path) -> 
     s, insider, logs = _insider_run(tmp_path)
     assert_reproduces_simulate(tmp_path / "run", 30, 1)
     assert insider.sent >= 3 * 14
-    assert s["messages_rejected"]["orchestrator"] >= 3 * 5  # states and commands of robot 3
-    assert s["messages_rejected"]["fleet"] >= 3 * 10  # agents' and plant's
+    by_reason = s["messages_rejected_by_reason"]
+    # Per iteration at least: robot 3's 3 states and 2 commands at the orchestrator; at the
+    # plant 3 controls and 2 commands, at agent 3 its 3 states, at each agent 3 controls.
+    assert by_reason["orchestrator"]["forged"] >= 3 * 5
+    assert by_reason["fleet"]["forged"] >= 3 * (5 + 3 + 3 * 4)
+    assert sum(by_reason["fleet"].values()) == s["messages_rejected"]["fleet"]
+    assert sum(by_reason["orchestrator"].values()) == s["messages_rejected"]["orchestrator"]
     assert "forged" in logs["stderr"]
+
+
+def test_an_insider_cannot_bypass_the_radio(tmp_path: Path) -> None:
+    """With the relay at 30 % loss on every link, the insider republishes every authentic
+    plan and state it sees onto the radio keys (without, or with a false, relay tag): every
+    copy is refused, and Φ is the lossy run's, to the bit."""
+    radio = tmp_path / "radio.toml"
+    radio.write_text("[radio]\nimpair = 'all'\nloss = 0.3\nseed = 7\n")
+    s, insider, _ = _insider_run(tmp_path, "--radio", str(radio))
+    scenario = short_scenario("lane-change", 30)
+    config = radio_from_dict(tomllib.loads(radio.read_text())["radio"], scenario)
+    expected = simulate_radio(scenario, "ildmpc", 1, config)
+    assert [it["phi"] for it in s["iterations"]] == [it.phi for it in expected.iterations]
+    assert s["restarts"] == []
+    assert insider.sent >= 3 * 14 + 3 * 5 * 5
+    assert s["messages_rejected_by_reason"]["fleet"]["forged"] >= 3 * 5 * 5
