@@ -195,6 +195,19 @@ class Restart:
         }
 
 
+def _stalled_on(col: _Collector, k: int) -> str:
+    """Which robots a stalled iteration waits for at sample k: whose state of k has not come,
+    and whose command for k − 1 (what the plant needs to step) had not either."""
+    if k >= col.got_state.shape[1]:
+        return ""
+    states = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_state[:, k]))
+    cmds = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_cmd[:, k - 1])) if k else ""
+    text = f": no state from the plant for robots {states}" if states else ""
+    if cmds:
+        text += f"; no command for sample {k - 1} from robots {cmds}"
+    return text
+
+
 @dataclass
 class _Collector:
     """One iteration's trajectories as they come in."""
@@ -686,7 +699,8 @@ class Fleet:
                         break
                     k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
                     raise FleetFailure(
-                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample {k_done}"
+                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample "
+                        f"{k_done}{_stalled_on(col, k_done)}"
                     )
                 tag = event[0]
                 if tag == "state":

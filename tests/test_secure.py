@@ -14,7 +14,9 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import queue
+import signal
 import stat
 import subprocess
 import threading
@@ -737,3 +739,38 @@ def test_an_insider_cannot_bypass_the_radio(tmp_path: Path) -> None:
     assert s["restarts"] == []
     assert insider.sent >= 3 * 14 + 3 * 5 * 5
     assert s["messages_rejected_by_reason"]["fleet"]["forged"] >= 3 * 5 * 5
+
+
+def test_the_stall_watchdog_ends_a_run_that_makes_no_progress_naming_robots_and_sample(
+    tmp_path: Path,
+) -> None:
+    """The plant stopped (SIGSTOP) mid-iteration: no state comes, no one is dead yet (its
+    lease is Zenoh's 10 s); after --stall-timeout the orchestrator ends the run, exit 1,
+    saying which sample and which robots' states and commands it was waiting for."""
+    out = tmp_path / "run"
+    argv = launch_argv(
+        out, "--samples", "200", "--iterations", "1", "--plan-timeout", "30",
+        "--cmd-timeout", "30", "--stall-timeout", "2",
+    )  # fmt: skip
+    endpoint = argv[argv.index("--listen") + 1]
+    with running_logged(argv, tmp_path / "stderr") as proc:
+        line_starting(proc, "router: ")
+        states: queue.Queue[bytes] = queue.Queue()
+        with client(endpoint) as session:
+            sub = session.declare_subscriber(
+                wire.Keys("t").state(0), lambda s: states.put(s.payload.to_bytes())
+            )
+            limits, k = wire.Limits(5, 200, 10, 2.0), -1
+            deadline = time.monotonic() + TIMEOUT
+            while k < 0 and time.monotonic() < deadline:  # the first state: the run is on
+                with contextlib.suppress(queue.Empty, wire.Rejected):
+                    k = wire.decode_state(states.get(timeout=1.0), 0, limits).k
+            sub.undeclare()
+        plant = [pid for pid, cmd in children_of(proc.pid) if "-m plant" in cmd]
+        assert len(plant) == 1 and k >= 0
+        os.kill(plant[0], signal.SIGSTOP)
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+    assert proc.returncode == 1, stderr
+    assert "launch failed: iteration 0: no progress for 2 s at sample " in stderr
+    assert "no state from the plant for robots " in stderr
