@@ -32,6 +32,9 @@ config and its `.keys` file, nothing else.
 from __future__ import annotations
 
 import argparse
+import base64
+import datetime
+import ipaddress
 import json
 import os
 import secrets
@@ -55,6 +58,7 @@ from ildmpc.wire import Keys, plan_receivers, plan_sources
 ROUTER_FILE = "router.json5"
 DICTIONARY_FILE = "passwords.txt"
 KEY_FILE = "run.key"
+CA_FILE = "ca.pem"  # the run's CA certificate (mutual TLS), for inspection
 INDEX_FILE = "deployment.json"  # the run id and the users, for `launch --deployment`
 
 # Message kinds of Zenoh's access control, by what a process does: what it sends in
@@ -93,7 +97,8 @@ class Deployment:
     robots: int
     router: Path  # the router's config: dictionary, access control
     clients: dict[str, Path]  # user → its client config (credentials only)
-    key_file: Path | None  # the run's message-authentication key, if written
+    key_file: Path | None  # the run's master key, if written
+    tls: bool = False  # mutual TLS: clients connect to tls/ endpoints with their certificate
 
 
 def robot_user(i: int) -> str:
@@ -220,9 +225,13 @@ def access_control(keys: Keys, scenario: Scenario) -> dict[str, Any]:
     }
 
 
-def router_config(dictionary: Path, keys: Keys, scenario: Scenario) -> dict[str, Any]:
-    """The router's config: loopback defaults, usrpwd against `dictionary`, the ACL."""
-    return {
+def router_config(
+    dictionary: Path, keys: Keys, scenario: Scenario, tls: TlsMaterial | None = None
+) -> dict[str, Any]:
+    """The router's config: loopback defaults, usrpwd against `dictionary`, the ACL; with
+    `tls`, mutual TLS too (every client must show a certificate of the run's CA) and each
+    subject matched by its certificate's common name as well as its user name."""
+    config: dict[str, Any] = {
         "mode": "router",
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
@@ -231,10 +240,15 @@ def router_config(dictionary: Path, keys: Keys, scenario: Scenario) -> dict[str,
         },
         "access_control": access_control(keys, scenario),
     }
+    if tls is not None:
+        config["transport"]["link"] = {"tls": tls.router()}
+        for subject in config["access_control"]["subjects"]:
+            subject["cert_common_names"] = [subject["id"]]
+    return config
 
 
-def client_config(cred: Credentials) -> dict[str, Any]:
-    return {
+def client_config(cred: Credentials, tls: TlsMaterial | None = None) -> dict[str, Any]:
+    config: dict[str, Any] = {
         "mode": "client",
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
@@ -242,6 +256,109 @@ def client_config(cred: Credentials) -> dict[str, Any]:
             "auth": {"usrpwd": {"user": cred.user, "password": cred.password}},
         },
     }
+    if tls is not None:
+        config["transport"]["link"] = {"tls": tls.client(cred.user)}
+    return config
+
+
+# --------------------------------------------------------------------------- certificates
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+@dataclass(frozen=True)
+class TlsMaterial:
+    """A run's certificate authority and one certificate per user (common name = user),
+    plus the router's (common name `router`, valid for `hosts`). The CA's private key is
+    not kept: no certificate can be added to the run afterwards. PEM bytes."""
+
+    ca: bytes
+    certificates: dict[str, tuple[bytes, bytes]]  # user → (certificate, private key)
+    router_certificate: tuple[bytes, bytes]
+
+    def router(self) -> dict[str, Any]:
+        cert, key = self.router_certificate
+        return {
+            "root_ca_certificate_base64": _b64(self.ca),
+            "listen_certificate_base64": _b64(cert),
+            "listen_private_key_base64": _b64(key),
+            "enable_mtls": True,
+        }
+
+    def client(self, user: str) -> dict[str, Any]:
+        cert, key = self.certificates[user]
+        return {
+            "root_ca_certificate_base64": _b64(self.ca),
+            "connect_certificate_base64": _b64(cert),
+            "connect_private_key_base64": _b64(key),
+            "enable_mtls": True,
+        }
+
+
+def make_tls_material(names: Sequence[str], hosts: Sequence[str]) -> TlsMaterial:
+    """A fresh CA (ECDSA P-256, valid for 30 days) and a certificate signed by it per user."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=30)
+
+    def subject(common_name: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+    def pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+        return key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = subject("ildmpc run CA")
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    sans: list[x509.GeneralName] = []
+    for host in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            sans.append(x509.DNSName(host))
+
+    def issue(common_name: str) -> tuple[bytes, bytes]:
+        key = ec.generate_private_key(ec.SECP256R1())
+        usage = [ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH]
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(subject(common_name))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        return cert.public_bytes(serialization.Encoding.PEM), pem_key(key)
+
+    return TlsMaterial(
+        ca.public_bytes(serialization.Encoding.PEM),
+        {name: issue(name) for name in names},
+        issue("router"),
+    )
 
 
 # --------------------------------------------------------------------------- files
@@ -279,12 +396,18 @@ def write_deployment(
     *,
     credentials: dict[str, Credentials] | None = None,
     key: bytes | None = None,
+    tls_hosts: Sequence[str] = (),
 ) -> Deployment:
     """Write a run's router config, password dictionary and per-user client configs (and
-    its key file, if `key` is given) into `directory`, which must not hold them yet."""
+    its key file, if `key` is given) into `directory`, which must not hold them yet. With
+    `tls_hosts` (the router's addresses or names), mutual TLS too: a per-run CA, a
+    certificate per user inside its client config and the router's, `ca.pem` beside."""
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     creds = credentials or make_credentials(scenario.n)
+    tls = make_tls_material(list(creds), tls_hosts) if tls_hosts else None
+    if tls is not None:
+        _write_private(directory / CA_FILE, tls.ca)
     dictionary = directory / DICTIONARY_FILE
     _write_private(dictionary, "".join(f"{c.user}:{c.password}\n" for c in creds.values()).encode())
     router = directory / ROUTER_FILE
@@ -292,7 +415,7 @@ def write_deployment(
         router,
         _json5(
             f"Router of run {keys.run_id}: usrpwd + access control (fleetlink/secure.py)",
-            router_config(dictionary, keys, scenario),
+            router_config(dictionary, keys, scenario, tls),
         ),
     )
     clients = {}
@@ -301,7 +424,8 @@ def write_deployment(
         _write_private(
             path,
             _json5(
-                f"Client {user} of run {keys.run_id}; add connect/endpoints", client_config(cred)
+                f"Client {user} of run {keys.run_id}; add connect/endpoints",
+                client_config(cred, tls),
             ),
         )
         clients[user] = path
@@ -317,9 +441,16 @@ def write_deployment(
             if user != "orchestrator":
                 secret = wire.format_credentials(dealer.credentials(identity_of(user)))
                 _write_private(credentials_file(directory, user), secret)
-    index = {"run_id": keys.run_id, "robots": scenario.n, "users": sorted(clients)}
+    index = {
+        "run_id": keys.run_id,
+        "robots": scenario.n,
+        "users": sorted(clients),
+        "tls": tls is not None,
+    }
     _write_private(directory / INDEX_FILE, (json.dumps(index, indent=2) + "\n").encode())
-    return Deployment(directory, keys.run_id, scenario.n, router, clients, key_file)
+    return Deployment(
+        directory, keys.run_id, scenario.n, router, clients, key_file, tls is not None
+    )
 
 
 def read_deployment(directory: Path) -> Deployment:
@@ -347,6 +478,7 @@ def read_deployment(directory: Path) -> Deployment:
         directory / ROUTER_FILE,
         clients,
         key_file if key_file.is_file() else None,
+        index.get("tls") is True,
     )
 
 
@@ -363,6 +495,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", required=True, help="the run's id (its keys' prefix)")
     p.add_argument("--out", type=Path, required=True, help="a new directory for the files")
     p.add_argument("--no-key", action="store_true", help="do not write a run key file")
+    p.add_argument(
+        "--tls",
+        metavar="HOST",
+        action="append",
+        default=[],
+        help="mutual TLS: a per-run CA and a certificate per user; HOST (repeatable) is an "
+        "address or name the robots reach the router at (its certificate's names)",
+    )
     return p
 
 
@@ -381,7 +521,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"python -m fleetlink.secure: error: --out: {args.out} is not empty", file=sys.stderr)
         return EXIT_BAD_INPUT
     deployment = write_deployment(
-        args.out, keys, scenario, key=None if args.no_key else wire.new_key()
+        args.out, keys, scenario, key=None if args.no_key else wire.new_key(), tls_hosts=args.tls
     )
     print(f"router config: {deployment.router}")
     for user, path in deployment.clients.items():

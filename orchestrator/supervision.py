@@ -31,7 +31,7 @@ from typing import Any
 
 from fleetlink.options import BadInput, non_negative_int
 from fleetlink.secure import Deployment, read_deployment, write_deployment
-from fleetlink.session import RunKeyError, read_key_file
+from fleetlink.session import RunKeyError, free_endpoint, read_key_file
 from ildmpc.wire import Keys
 from orchestrator.fleet import Fault, Fleet, FleetConfig
 
@@ -160,6 +160,12 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             raise BadInput(
                 f"--deployment: it is for {deployment.robots} robots, the scenario has {n}"
             )
+        if deployment.tls and args.listen is not None and not args.listen.startswith("tls/"):
+            raise BadInput(
+                f"--listen: {args.listen}: the deployment is mutual TLS: give a tls/ endpoint"
+            )
+        if deployment.tls and args.listen is None:
+            config.listen = tls_endpoint(free_endpoint())
         config.run_id = deployment.run_id
         config.zenoh_config = deployment.router
         config.child_configs = dict(deployment.clients)
@@ -188,12 +194,25 @@ def secure_deployment(
     the router and every child at them."""
     if not args.secure:
         return None
+    # Mutual TLS on the router's endpoint: a tcp/ endpoint becomes the tls/ one of the same
+    # address, whose name the router's certificate carries.
+    endpoint = tls_endpoint(config.listen or free_endpoint())
+    host = endpoint[4:].rsplit(":", 1)[0].strip("[]")
     deployment = write_deployment(
-        out / "secure" / config.run_id, Keys(config.run_id), config.scenario
+        out / "secure" / config.run_id,
+        Keys(config.run_id),
+        config.scenario,
+        tls_hosts=sorted({"127.0.0.1", "localhost", host}),
     )
+    config.listen = endpoint
     config.zenoh_config = deployment.router
     config.child_configs = dict(deployment.clients)
     return deployment
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """The tls/ endpoint of the address of `endpoint` (tcp/H:P → tls/H:P)."""
+    return "tls/" + endpoint.split("/", 1)[1]
 
 
 def launch_options(args: argparse.Namespace) -> dict[str, Any]:

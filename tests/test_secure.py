@@ -71,6 +71,17 @@ def client(endpoint: str, base: Path | None = None) -> zenoh.Session:
     return zenoh.open(zenoh_config(mode="client", connect=endpoint, base=base))
 
 
+def _client_json(path: Path) -> dict:
+    """A client config that fleetlink.secure wrote (JSON after a comment line)."""
+    return json.loads(path.read_text().split("\n", 1)[1])
+
+
+def _open_json(endpoint: str, config: dict) -> zenoh.Session:
+    conf = zenoh.Config.from_json5(json.dumps(config))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
 # --------------------------------------------------------------------------- the rogue
 
 
@@ -399,12 +410,24 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
         assert stat.S_IMODE(secure_dir.stat().st_mode) == 0o700
         for path in secure_dir.iterdir():
             assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+        assert endpoint.startswith("tls/127.0.0.1:")  # mutual TLS
         with pytest.raises(zenoh.ZError):
             client(endpoint)  # no credentials: no session
+        robot2_config = _client_json(secure_dir / "robot2.json5")
+        no_certificate = json.loads(json.dumps(robot2_config))
+        for name in ("connect_certificate_base64", "connect_private_key_base64"):
+            del no_certificate["transport"]["link"]["tls"][name]
+        with pytest.raises(zenoh.ZError):
+            _open_json(endpoint, no_certificate)  # robot 2's password, no certificate
+        swapped = json.loads(json.dumps(robot2_config))  # robot 2's password, robot 3's cert
+        swapped["transport"]["link"] = _client_json(secure_dir / "robot3.json5")["transport"][
+            "link"
+        ]
         arrived: queue.Queue[tuple[str, bytes]] = queue.Queue()
         with (
             client(endpoint, secure_dir / "plant.json5") as witness,
             client(endpoint, secure_dir / "robot2.json5") as robot2,
+            _open_json(endpoint, swapped) as mixed,
         ):
             keys = wire.Keys("t")
             subs = [
@@ -416,6 +439,8 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
             time.sleep(0.5)
             for n in range(20):
                 robot2.put(keys.cmd(1), b"own %d" % n, congestion_control=BLOCK)
+                for key in (keys.cmd(1), keys.cmd(2)):  # a subject matches name and cert
+                    mixed.put(key, b"mixed %d" % n, congestion_control=BLOCK)
                 for key in (keys.cmd(2), keys.plan(2), keys.state(2), keys.control):
                     robot2.put(key, b"robot 3's %d" % n, congestion_control=BLOCK)
                 time.sleep(0.02)
@@ -425,9 +450,10 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
         ours = []
         while not arrived.empty():
             key, payload = arrived.get()
-            if payload.startswith((b"own", b"robot 3's")):
+            if payload.startswith((b"own", b"robot 3's", b"mixed")):
                 ours.append((key, payload))
         assert ours and all(key == keys.cmd(1) for key, _ in ours)  # robot 3's never came
+        assert not [p for _, p in ours if p.startswith(b"mixed")]  # nor any of the mix's
         proc.communicate(timeout=TIMEOUT)
         stderr = (tmp_path / "stderr").read_text()
         assert proc.returncode == 0, stderr
