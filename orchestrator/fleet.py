@@ -246,6 +246,7 @@ class _Collector:
         self.cmds_left = n * t
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
         self.cmd_bytes: list[dict[int, bytes]] = [{} for _ in range(n)]  # accepted, by k
+        self.complete = -1  # the newest sample with every robot's state
 
     def settle_cmd(self, i: int, k: int) -> None:
         if not self.cmd_done[i, k]:
@@ -752,11 +753,17 @@ class Fleet:
                 if msg.q == q and (msg.x != list(col.x[i, msg.k]) or msg.rho != col.rho[i, msg.k]):
                     reason = CONFLICT  # the first authentic state of (q, k) is the one
                 raise Rejected(reason, f"state ({msg.q}, {msg.k}) during iteration {q}")
+            if msg.k > col.complete + 1:  # the plant sends every state of k before any of k+1
+                raise Rejected(RANGE, f"state ({q}, {msg.k}) before every state of {msg.k - 1}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return None
         k = msg.k
         col.got_state[i, k] = True
+        while (
+            col.complete + 1 < col.got_state.shape[1] and col.got_state[:, col.complete + 1].all()
+        ):
+            col.complete += 1
         col.states_left -= 1
         col.x[i, k] = msg.x
         col.rho[i, k] = msg.rho
