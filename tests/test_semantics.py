@@ -1,0 +1,132 @@
+"""The semantic checks of docs/protocol.md §5 on a real agent (its own Zenoh session, on no
+network): a plan ahead of the agent's clock or beyond what its robot can reach is `range`,
+a second, different state or plan of the same (q, k) is `conflict`, the same one again is
+`stale` — every message authentic, made with its sender's own credentials."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import zenoh
+
+from agents.agent import Agent
+from ildmpc import wire
+from ildmpc.iteration import IterationSpec
+from ildmpc.memory import INITIAL
+from ildmpc.plans import out_of_reach
+from ildmpc.scenario import load_scenario
+from ildmpc.simulate import simulate
+
+RUN = "semantics"
+SCENARIO = load_scenario("lane-change")
+
+
+def reach_step(robot: int) -> float:
+    return float(np.abs(SCENARIO.robots[robot].C).sum()) * SCENARIO.u_max
+
+
+def test_every_plan_of_a_real_run_is_within_reach_and_a_moved_one_is_not() -> None:
+    scenario = replace(SCENARIO, samples=30)
+    result = simulate(scenario, "ildmpc", 1)
+    for it in result.iterations:
+        for i, r in enumerate(it.robots):
+            spec = scenario.robots[i]
+            for k in range(0, 30, 5):
+                plan = r.rho[k : k + 11]
+                why = out_of_reach(plan, k, rho0=spec.rho0, rate=spec.rho_rate, step=reach_step(i))
+                assert why is None, (it.q, i, k, why)
+    spec, step = scenario.robots[2], reach_step(2)
+    real = result.iterations[-1].robots[2].rho[3:14]
+    for bad in (real + 50, np.full(11, 1e300), np.concatenate([real[:5], real[5:] + 2.0])):
+        assert out_of_reach(bad, 3, rho0=spec.rho0, rate=spec.rho_rate, step=step) is not None
+
+
+@pytest.fixture
+def agent() -> Iterator[Agent]:
+    """Agent 1 of lane-change (it takes robots 2's and 5's plans), iteration 0 started,
+    with its own credentials as the process's."""
+    dealer = wire.Dealer(bytes(range(32)), RUN, SCENARIO.n, _receivers())
+    wire.use_key(dealer.credentials("agent/1"), RUN)
+    conf = zenoh.Config()
+    for key, value in (
+        ("mode", '"peer"'),
+        ("scouting/multicast/enabled", "false"),
+        ("scouting/gossip/enabled", "false"),
+        ("listen/endpoints", "[]"),
+    ):
+        conf.insert_json5(key, value)
+    try:
+        with zenoh.open(conf) as session:
+            a = Agent(SCENARIO, 0, wire.Keys(RUN), session, plan_timeout=1.0, memory_timeout=1.0)
+            a._begin(IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5}))
+            a.dealer = dealer  # type: ignore[attr-defined]
+            yield a
+    finally:
+        wire.use_key(None, RUN)
+
+
+def _receivers():
+    receivers = [wire.plan_receivers(SCENARIO, j) for j in range(SCENARIO.n)]
+    return receivers.__getitem__
+
+
+def _state(agent: Agent, k: int, rho: float) -> bytes:
+    plant = agent.dealer.auth("plant")  # type: ignore[attr-defined]
+    x = SCENARIO.robots[0].x0
+    return wire.encode_state(0, 0, k, x, rho, np.zeros(2), auth=plant)
+
+
+def _plan(agent: Agent, j: int, k: int, rho: np.ndarray) -> bytes:
+    sender = agent.dealer.auth(wire.agent_name(j))  # type: ignore[attr-defined]
+    return wire.encode_plan(j, 0, k, rho, np.zeros(3), auth=sender)
+
+
+def _reachable(j: int, k: int) -> np.ndarray:
+    spec = SCENARIO.robots[j]
+    return spec.rho0 + spec.rho_rate * np.arange(k, k + 11)
+
+
+def test_a_plan_ahead_of_the_agents_clock_or_out_of_reach_is_range(agent: Agent) -> None:
+    j = agent.sources[0]
+    key = agent.keys.plan(j)
+    agent.handle(("state", agent.keys.state(0), _state(agent, 0, SCENARIO.robots[0].rho0)))
+    agent.handle(("plan", j, key, _plan(agent, j, 5, _reachable(j, 5))))  # ahead: k + 5
+    too_far = _reachable(j, 1)
+    too_far[3:] += 5.0
+    agent.handle(("plan", j, key, _plan(agent, j, 1, too_far)))
+    agent.handle(("plan", j, key, _plan(agent, j, 1, np.full(11, 1e300))))
+    assert agent.rejections.by_reason == {wire.RANGE: 3}
+    agent.handle(("plan", j, key, _plan(agent, j, 1, _reachable(j, 1))))  # the next: taken
+    assert agent.rejections.total == 3 and agent.plan_seen[j] == (0, 1)
+
+
+def test_a_second_different_message_of_the_same_sample_is_a_conflict(agent: Agent) -> None:
+    j = agent.sources[0]
+    key, state_key = agent.keys.plan(j), agent.keys.state(0)
+    rho0 = SCENARIO.robots[0].rho0
+    first = _state(agent, 0, rho0)
+    agent.handle(("state", state_key, first))
+    agent.handle(("state", state_key, first))  # the same again: stale
+    agent.handle(("state", state_key, _state(agent, 0, rho0 + 0.1)))  # another: conflict
+    plan = _plan(agent, j, 0, _reachable(j, 0))
+    agent.handle(("plan", j, key, plan))
+    agent.handle(("plan", j, key, plan))
+    agent.handle(("plan", j, key, _plan(agent, j, 0, _reachable(j, 0) + 0.01)))
+    assert agent.rejections.by_reason == {wire.STALE: 2, wire.CONFLICT: 2}
+    assert agent.state is not None and agent.state.rho == rho0  # the first one stands
+    assert agent.rejections.take_by_reason() == {wire.STALE: 2, wire.CONFLICT: 2}
+    assert agent.rejections.take() == 0
+
+
+def test_a_plan_in_another_senders_name_is_forged(agent: Agent) -> None:
+    """Agent 3 (which agent 1 does not listen to) tags a plan as robot 2's with its own
+    keys: agent 1 has no tag it can check."""
+    j = agent.sources[0]
+    mine = agent.dealer.credentials("agent/3")  # type: ignore[attr-defined]
+    rogue = wire.Auth(wire.Credentials(wire.agent_name(j), mine.receive, mine.send), RUN)
+    payload = wire.encode_plan(j, 0, 0, _reachable(j, 0), np.zeros(3), auth=rogue)
+    agent.handle(("plan", j, agent.keys.plan(j), payload))
+    assert agent.rejections.by_reason == {wire.FORGED: 1}
