@@ -45,6 +45,7 @@ from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
+    CONFLICT,
     PLAN,
     PLANT,
     RANGE,
@@ -111,6 +112,7 @@ class PlantEmulator:
         self.applied = np.zeros((self.n, 2))
         self.held = [False] * self.n
         self.got = [False] * self.n
+        self.cmd_bytes = [b""] * self.n  # the accepted command of the open sample, as sent
         self.count = 0
         self.deadline: Deadline | None = None
         self.t0 = 0.0
@@ -189,6 +191,9 @@ class PlantEmulator:
             robot = self.keys.robot_of(key, self.n)
             msg = decode_cmd(payload, robot, self.limits)
             if not self.active or (msg.q, msg.k) != (self.q, self.k) or self.got[robot]:
+                again = self.got[robot] and (msg.q, msg.k) == (self.q, self.k)
+                if again and payload != self.cmd_bytes[robot]:  # the first one is the one
+                    raise Rejected(CONFLICT, f"a second, different command ({msg.q}, {msg.k})")
                 if (msg.q, msg.k) <= (self.q, self.k):
                     raise Rejected(STALE, f"command for ({msg.q}, {msg.k}) at ({self.q}, {self.k})")
                 raise Rejected(RANGE, f"command for ({msg.q}, {msg.k}) ahead of the plant")
@@ -196,6 +201,7 @@ class PlantEmulator:
             self._reject(key, exc, robot)
             return
         self.got[robot] = True
+        self.cmd_bytes[robot] = payload
         self.count += 1
         if self.relay is None:
             self.inputs[robot] = msg.u
