@@ -332,8 +332,16 @@ class Auth:
     derives from its receiving secret. `origin` is the full key a message is first
     published on (it names the run), `signed` the message's bytes before the tag block."""
 
-    def __init__(self, creds: Credentials, run_id: str) -> None:
+    def __init__(
+        self,
+        creds: Credentials,
+        run_id: str,
+        memory_readers: Callable[[int], Sequence[int]] | None = None,
+    ) -> None:
         self.identity = creds.identity
+        # Per robot j, the other robots that read memory/<j>/* (ILDMPC's coupling targets):
+        # a memory reply is tagged for them too.
+        self.memory_readers = memory_readers or (lambda j: ())
         self.keys = Keys(run_id)
         self._me = receiver_id(creds.identity).to_bytes(4, "big")
         self._receive = creds.receive
@@ -350,6 +358,8 @@ class Auth:
         own = agent_name(robot) if robot is not None and 0 <= robot < MAX_ROBOTS else None
         if kind == STATE:
             wanted = [ORCHESTRATOR, WATCH, own]
+        elif kind == MEMORY and robot is not None:
+            wanted = [own, *(agent_name(i) for i in self.memory_readers(robot) if i != robot)]
         elif kind in (TICK, MEMORY) or (kind == JOIN and sender == ORCHESTRATOR):
             wanted = [own]
         elif kind == JOIN:
@@ -479,6 +489,7 @@ class Dealer(Auth):
         run_id: str,
         robots: int,
         plan_receivers: Callable[[int], Sequence[int]] | None = None,
+        memory_readers: Callable[[int], Sequence[int]] | None = None,
     ) -> None:
         if len(master) < MIN_KEY_BYTES:
             raise ValueError(
@@ -488,7 +499,9 @@ class Dealer(Auth):
         self.robots = robots
         self.plan_receivers = plan_receivers or (lambda j: [i for i in range(robots) if i != j])
         super().__init__(
-            Credentials(ORCHESTRATOR, receive_secret(master, ORCHESTRATOR), {}), run_id
+            Credentials(ORCHESTRATOR, receive_secret(master, ORCHESTRATOR), {}),
+            run_id,
+            memory_readers,
         )
         self._receives: dict[str, bytes] = {}  # identity → its receiving secret, as needed
         self._pairs: dict[tuple[str, str], Any] = {}
@@ -502,7 +515,7 @@ class Dealer(Auth):
         return Credentials(identity, self._receive_of(identity), send)
 
     def auth(self, identity: str) -> Auth:
-        return Auth(self.credentials(identity), self.keys.run_id)
+        return Auth(self.credentials(identity), self.keys.run_id, self.memory_readers)
 
     def _receive_of(self, name: str) -> bytes:
         secret = self._receives.get(name)

@@ -287,7 +287,13 @@ class Fleet:
         self.key = config.key if config.key is not None else new_key()
         sources = [set(plan_sources(self.scenario, i)) for i in range(self.n)]
         receivers = [[i for i in range(self.n) if j in sources[i]] for j in range(self.n)]
-        self.dealer = Dealer(self.key, config.run_id, self.n, receivers.__getitem__)
+        readers: list[list[int]] = [[] for _ in range(self.n)]  # of memory/<j>/*, besides j
+        for i in range(self.n):
+            for j in sorted({j for j, _ in self.scenario.coupling_terms(i, True)} - {i}):
+                readers[j].append(i)
+        self.dealer = Dealer(
+            self.key, config.run_id, self.n, receivers.__getitem__, readers.__getitem__
+        )
         self.auth = self.dealer.auth(ORCHESTRATOR)
         self.events = EventQueue()
         self.rejections = Rejections("orchestrator", log)
@@ -338,7 +344,6 @@ class Fleet:
                 self._wait_until_up(f"before iteration {spec.q}")
                 it = self._run_iteration(spec)
                 self.store.save_iteration(it)
-                self.store.set_meta(messages_rejected_by_reason=self.rejections_by_reason())
                 result.iterations.append(it)
                 on_iteration(it)
             result.converged = schedule.converged(result.iterations)
@@ -354,14 +359,6 @@ class Fleet:
         """Wall time of each lockstep sample: plant's states for k in → every state k+1 in
         at the orchestrator (which includes every command for k reaching the plant)."""
         return self._sample_ms
-
-    def rejections_by_reason(self) -> dict[str, dict[str, int]]:
-        """Every rejection of the run so far, per reason: the orchestrator's own and the
-        fleet's (what the agents and the plant reported)."""
-        fleet: Counter[str] = Counter()
-        for counts in self.rejected_by.values():
-            fleet.update(counts)
-        return {"orchestrator": dict(self.rejections.by_reason), "fleet": dict(fleet)}
 
     def restarts_in(self, q: int) -> list[int]:
         """Restarts per robot (0-based index) during iteration q."""
