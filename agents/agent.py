@@ -29,16 +29,16 @@ import argparse
 import itertools
 import logging
 import secrets
-import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from fleetlink.options import positive_seconds
+from fleetlink.options import BadInput, positive_seconds
 from fleetlink.session import (
-    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -50,6 +50,7 @@ from fleetlink.session import (
     run_main,
     zenoh_config,
 )
+from fleetlink.trace import Trace, trace_from_env
 from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
@@ -86,6 +87,8 @@ from ildmpc.wire import (
 log = logging.getLogger("agent")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+# Events of the relay's copies, which carry the plant's relay tag (fleetlink.session).
+RADIO_STATE, RADIO_PLAN = "radio state", "radio plan"
 # Queries go to every queryable on the key and every reply comes back unmerged: a rogue
 # queryable's forged reply is then one more reply to reject, never one that hides ours.
 _EVERY_REPLY = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
@@ -108,8 +111,10 @@ class Agent:
         plan_timeout: float,
         memory_timeout: float,
         relay: bool = False,
+        trace: Trace | None = None,
     ) -> None:
         self.scenario = scenario
+        self.trace = trace
         self.robot = robot
         self.keys = keys
         self.session = session
@@ -164,9 +169,16 @@ class Agent:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "state":
-            self._on_state(*event[1:])
+            if self.trace is not None and len(event) > 3:
+                self._traced_state(event[1], event[2], event[3])
+                return
+            self._on_state(event[1], event[2])
         elif tag == "plan":
-            self._on_plan(*event[1:])
+            self._on_plan(event[1], event[2], event[3])
+        elif tag == RADIO_STATE:  # a copy from the relay, with the plant's relay tag
+            self._on_state(event[1], event[2], event[3])
+        elif tag == RADIO_PLAN:
+            self._on_plan(event[1], event[2], event[3], event[4])
         elif tag == "control":
             self._on_control(event[1], event[2])
         elif tag == "tick":
@@ -211,6 +223,17 @@ class Agent:
         self.state, self.state_seen, self.state_bytes = msg, (msg.q, msg.k), payload
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
+
+    def _traced_state(self, key: str, payload: bytes, arrived_ns: int) -> None:
+        assert self.trace is not None
+        dequeued = time.monotonic_ns()
+        self._on_state(key, payload)
+        s = self.state
+        if s is not None and s.q == self.q:
+            mark, i = self.trace.mark, self.robot
+            mark("state_cb", i, s.q, s.k, arrived_ns)
+            mark("state_deq", i, s.q, s.k, dequeued)
+            mark("state_ok", i, s.q, s.k)
 
     def _on_tick(self, key: str, payload: bytes) -> None:
         try:
@@ -296,11 +319,16 @@ class Agent:
         self.limits = Limits.of(self.scenario, delays)
         self.learner.delay = self.delay
 
-    def join(self, attempts: int = 3) -> bool:
+    def join(self, timeout: float, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next
-        start). False if no valid reply came."""
+        start): at least `attempts` times, and again until `timeout` seconds have passed (a
+        fleet whose agents all start at once can keep a loaded orchestrator busy for longer
+        than one query's wait). False if no valid reply came."""
         key = self.keys.join(self.robot)
-        for attempt in range(attempts):
+        deadline = time.monotonic() + timeout
+        for attempt in itertools.count():
+            if attempt >= attempts and time.monotonic() >= deadline:
+                break
             nonce = secrets.token_bytes(16)
             replies = self.session.get(
                 key,
@@ -479,32 +507,40 @@ class Agent:
 
     def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
         """Decide at sample k from state (x, ρ) — for k + d with a command delay d — and
-        publish the plan and the command."""
+        publish the command and the plan."""
         c = self.controller
         assert c is not None
         t0 = time.perf_counter()
+        trace = self.trace
+        if trace is not None:
+            trace.mark("solve_begin", self.robot, self.q, k)
         self._take_plans(k)
         decision = decide(c, self.own, k, self.delay, x, rho, self.used, self.limits.samples)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
+        if trace is not None:
+            trace.mark("solve_end", self.robot, self.q, k)
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
         rejected = self.rejections.take_by_reason()
-        self.cmd_pub.put(
-            encode_cmd(
-                self.robot,
-                self.q,
-                k,
-                decision.u,
-                solve_ms=solve_ms,
-                residual=0.0 if result is None else result.terminal_residual,
-                status=decision.status,
-                stale=stale,
-                rejected=sum(rejected.values()),
-                predicted=predicted,
-                rejected_by=rejected,
-            )
+        cmd = encode_cmd(
+            self.robot,
+            self.q,
+            k,
+            decision.u,
+            solve_ms=solve_ms,
+            residual=0.0 if result is None else result.terminal_residual,
+            status=decision.status,
+            stale=stale,
+            rejected=sum(rejected.values()),
+            predicted=predicted,
+            rejected_by=rejected,
         )
+        if trace is not None:
+            trace.mark("cmd_put", self.robot, self.q, k)
+        # The command first: the plant waits for every command of k before it steps; the
+        # plan is needed only at k + 1, and travels while the plant steps.
+        self.cmd_pub.put(cmd)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
         self.solve_s += solve_ms / 1e3
@@ -569,46 +605,75 @@ def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.
     raise AssertionError("unreachable")
 
 
-def serve(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class AgentOptions:
+    """The agent's command line, parsed and validated once (`agent_options`)."""
+
+    scenario: Scenario
+    robot: int  # 0-based
+    keys: Keys
+    connect: str
+    zenoh_config: Path | None
+    plan_timeout: float
+    memory_timeout: float
+    join_timeout: float
+    lease_ms: int
+    relay: bool
+
+
+def agent_options(args: argparse.Namespace) -> AgentOptions:
+    """Bad input raises BadInput (or ScenarioError): one line, exit status 2."""
     scenario = child_scenario(args)
     if not 1 <= args.robot <= scenario.n:
-        print(
-            f"python -m agents: error: --robot: {args.robot} is not a robot of "
-            f"{scenario.name} (1 … {scenario.n})",
-            file=sys.stderr,
+        raise BadInput(
+            f"--robot: {args.robot} is not a robot of {scenario.name} (1 … {scenario.n})"
         )
-        return EXIT_BAD_INPUT
-    robot = args.robot - 1
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
-        print(f"python -m agents: error: --run-id: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        raise BadInput(f"--run-id: {exc}") from None
+    # The lease this client announces is how long the router waits for a sign of it: a
+    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
+    if not 100 <= args.lease <= 600_000:
+        raise BadInput(f"--lease: {args.lease} ms is not 100 … 600000")
+    return AgentOptions(
+        scenario=scenario,
+        robot=args.robot - 1,
+        keys=keys,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        plan_timeout=args.plan_timeout,
+        memory_timeout=args.memory_timeout,
+        join_timeout=args.join_timeout,
+        lease_ms=args.lease,
+        relay=args.relay,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    return run_agent(agent_options(args))
+
+
+def run_agent(opts: AgentOptions) -> int:
+    scenario, robot, keys = opts.scenario, opts.robot, opts.keys
     # The learning step imports scipy.optimize on first use (ildmpc/learning.py): about
     # 0.3 s of CPU per agent. Done here, it is part of start-up; left to the first learning
     # iteration, every agent of the fleet would import it at the same moment and stall the
     # lockstep for about N × 0.3 s / cores (several seconds at N = 50 on two cores).
     import scipy.optimize  # noqa: F401
 
-    events = EventQueue()
-    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
-    # The lease this client announces is how long the router waits for a sign of it: a
-    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
-    if not 100 <= args.lease <= 600_000:
-        print(
-            f"python -m agents: error: --lease: {args.lease} ms is not 100 … 600000",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
-    conf.insert_json5("transport/link/tx/lease", str(args.lease))
+    trace = trace_from_env(f"agent{robot + 1}")
+    events = EventQueue(stamped=trace is not None)
+    conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
+    conf.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
-    session = open_when_there(conf, args.connect, args.join_timeout)
+    session = open_when_there(conf, opts.connect, opts.join_timeout)
     if session is None:
         log.error(
             "agent %d: cannot connect to %s within %g s (--join-timeout)",
-            args.robot,
-            args.connect,
-            args.join_timeout,
+            robot + 1,
+            opts.connect,
+            opts.join_timeout,
         )
         return EXIT_FAILURE
     with session:
@@ -617,33 +682,41 @@ def serve(args: argparse.Namespace) -> int:
             robot,
             keys,
             session,
-            plan_timeout=args.plan_timeout,
-            memory_timeout=args.memory_timeout,
-            relay=args.relay,
+            plan_timeout=opts.plan_timeout,
+            memory_timeout=opts.memory_timeout,
+            relay=opts.relay,
+            trace=trace,
         )
-        state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
-        handler = events.relay_handler if args.relay else events.sample_handler
+        state_key = keys.radio_state(robot) if opts.relay else keys.state(robot)
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
-            session.declare_subscriber(state_key, handler("state")),
+            session.declare_subscriber(
+                state_key,
+                events.relay_handler(RADIO_STATE) if opts.relay else events.sample_handler("state"),
+            ),
             session.liveliness().declare_subscriber(
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
         for j in agent.sources:
-            key = keys.radio(robot, j) if args.relay else keys.plan(j)
-            subs.append(session.declare_subscriber(key, handler("plan", j)))
-        if args.relay:
+            key = keys.radio(robot, j) if opts.relay else keys.plan(j)
+            handler = (
+                events.relay_handler(RADIO_PLAN, j)
+                if opts.relay
+                else events.sample_handler("plan", j)
+            )
+            subs.append(session.declare_subscriber(key, handler))
+        if opts.relay:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
-            if not agent.await_orchestrator(events, args.join_timeout):
+            if not agent.await_orchestrator(events, opts.join_timeout):
                 raise AgentError(
-                    f"agent {args.robot}: no orchestrator of run {keys.run_id} within "
-                    f"{args.join_timeout:g} s (--join-timeout)"
+                    f"agent {robot + 1}: no orchestrator of run {keys.run_id} within "
+                    f"{opts.join_timeout:g} s (--join-timeout)"
                 )
-            if not agent.join():
-                raise AgentError(f"agent {args.robot}: the orchestrator never answered its join")
+            if not agent.join(opts.join_timeout):
+                raise AgentError(f"agent {robot + 1}: the orchestrator never answered its join")
             while not agent.done:
                 event = events.get(agent.timeout())
                 if event is not None:
@@ -656,9 +729,11 @@ def serve(args: argparse.Namespace) -> int:
             token.undeclare()
             for entity in [*subs, agent.cmd_pub, agent.plan_pub]:
                 entity.undeclare()
+            if trace is not None:
+                trace.write()
         log.info(
             "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
-            args.robot,
+            robot + 1,
             time.process_time(),
             agent.busy_s,
             agent.solve_s,

@@ -34,7 +34,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +50,7 @@ from fleetlink.session import (
     free_endpoint,
     zenoh_config,
 )
+from fleetlink.zygote import ForkedProcess, ZygoteClient, ZygoteError
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -92,6 +93,10 @@ _PIPE_BYTES = 65536  # Linux's pipe capacity: credentials are written before the
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
+# What the zygote imports once for every child, and the module whose main each runs.
+_ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
+_MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
+
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
 
@@ -120,16 +125,18 @@ class Fault:
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class FleetConfig:
+    """What the networked run needs, validated (orchestrator/launch.py builds it once)."""
+
     scenario: Scenario
-    scenario_argv: list[str]  # makes a child build exactly `scenario`
+    scenario_argv: tuple[str, ...]  # makes a child build exactly `scenario`
     controller: str
     iterations: int
     run_id: str
     listen: str | None = None  # None: tcp/127.0.0.1:<a free port>
     zenoh_config: Path | None = None  # the router's base config (e.g. deploy/, --secure)
-    child_configs: dict[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
+    child_configs: Mapping[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
@@ -142,16 +149,17 @@ class FleetConfig:
     key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
-    faults: Sequence[Fault] = ()
+    faults: tuple[Fault, ...] = ()
     remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
+    zygote: bool = True  # fork the children from one that imported them (fleetlink/zygote)
 
 
 @dataclass
 class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
-    proc: subprocess.Popen | None  # None: a remote agent, not ours to start or kill
+    proc: subprocess.Popen | ForkedProcess | None  # None: a remote agent, not ours to start
     robot: int | None = None  # 0-based, for an agent
     generation: int = 0  # 0: the first process of this role; n: its n-th replacement
     state: str = STARTING
@@ -307,6 +315,8 @@ class Fleet:
         self._phase = "start-up"
         self._sample_ms: list[float] = []
         self.startup_s: float | None = None  # run() called → plant up and every agent joined
+        self.first_sample_s: float | None = None  # run() called → the first state of sample 0
+        self._started = 0.0
         self._running: tuple[IterationSpec, _Collector] | None = None
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
@@ -315,7 +325,10 @@ class Fleet:
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
         self.rejected_by: dict[int, Counter[str]] = {}  # per iteration: the fleet's, per reason
+        self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
+        self._on_up: Callable[[int, int], None] = lambda up, total: None
+        self._on_sample: Callable[[int, int], None] = lambda q, k: None
 
     # ------------------------------------------------------------------ the run
 
@@ -325,14 +338,24 @@ class Fleet:
         on_ready: Callable[[str], None] = lambda endpoint: None,
         on_iteration: Callable[[Iteration], None] = lambda it: None,
         on_event: Callable[[str], None] = lambda text: None,
+        on_up: Callable[[int, int], None] | None = None,
+        on_sample: Callable[[int, int], None] | None = None,
         previous: Sequence[Iteration] = (),
     ) -> RunResult:
-        """Run the schedule from after `previous` (finished iterations, for a resume)."""
-        start = time.perf_counter()
+        """Run the schedule from after `previous` (finished iterations, for a resume).
+        `on_up(up, total)`: processes up of those started, while waiting for them;
+        `on_sample(q, k)`: the first state of sample k of iteration q is in."""
+        start = self._started = time.perf_counter()
         cfg = self.config
         self._on_event = on_event
+        if on_up is not None:
+            self._on_up = on_up
+        if on_sample is not None:
+            self._on_sample = on_sample
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
+            if cfg.zygote:  # its imports overlap with the router's opening
+                self._zygote = ZygoteClient(_ZYGOTE_PRELOAD, self._child_env())
             self._open()
             on_ready(self.endpoint)
             self._spawn()
@@ -454,12 +477,21 @@ class Fleet:
         child.generation = generation
         return child
 
+    def _child_env(self) -> dict[str, str]:
+        return {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
         """Start a child with its credentials (and no one else's) on a pipe it inherits
-        (`--key-fd`)."""
-        env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+        (`--key-fd`): forked by the zygote, or a fresh interpreter without one."""
         identity = PLANT if robot is None else agent_name(robot)
         secret = format_credentials(self.dealer.credentials(identity))
+        if self._zygote is not None:
+            try:
+                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], secret)
+            except ZygoteError as exc:
+                raise FleetFailure(f"cannot start {name}: {exc}") from None
+            return self._started_child(name, token, proc, robot)
+        env = self._child_env()
         read, write = os.pipe()
         try:
             if len(secret) > _PIPE_BYTES:
@@ -478,6 +510,15 @@ class Fleet:
             os.close(read)
             if write >= 0:
                 os.close(write)
+        return self._started_child(name, token, proc, robot)
+
+    def _started_child(
+        self,
+        name: str,
+        token: str,
+        proc: subprocess.Popen | ForkedProcess,
+        robot: int | None,
+    ) -> Child:
         child = Child(name, token, proc, robot)
         threading.Thread(
             target=self._watch, args=(child,), name=f"watch {name}", daemon=True
@@ -495,7 +536,9 @@ class Fleet:
         if not waiting:
             return
         deadline = Deadline(self.config.startup_timeout)
+        total = len(self.children)
         while waiting := [c for c in self.children if c.state != UP]:
+            self._on_up(total - len(waiting), total)
             event = self.events.get(deadline.left())
             if event is None:
                 names = ", ".join(c.name for c in waiting)
@@ -504,6 +547,7 @@ class Fleet:
                     "token or no join)"
                 )
             self._common(event)
+        self._on_up(total, total)
         if phase == "start-up":
             self._phase = "running"
             log.info(
@@ -708,8 +752,11 @@ class Fleet:
                         states_at[k] += 1
                         if states_at[k] == 1:
                             first_at[k] = time.perf_counter()
+                            if self.first_sample_s is None:
+                                self.first_sample_s = first_at[k] - self._started
                             self._sample = k
                             self._inject(q, k)
+                            self._on_sample(q, k)
                         if states_at[k] == n and k > 0:
                             self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
                 elif tag == "cmd":
@@ -831,6 +878,9 @@ class Fleet:
                     encode_control(0, ABORT, reason="orchestrator stopping", auth=self.auth)
                 )
         _reap(everyone)
+        if self._zygote is not None:
+            self._zygote.close()
+            self._zygote = None
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()

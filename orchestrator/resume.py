@@ -127,8 +127,8 @@ def _resume(args: argparse.Namespace, path: Path) -> int:
     largs.resume = True
     largs.scenario = _recorded_scenario(largs.scenario, meta, args, path)
     console = Console(soft_wrap=True, highlight=False)
-    config, radio = launch.prepare(largs)  # bad stored options are bad input here
-    schedule = Schedule(config.scenario, config.controller, config.iterations)
+    config = launch.launch_config(largs)  # bad stored options are bad input here
+    schedule = Schedule(config.scenario, config.fleet.controller, config.fleet.iterations)
     with IterationStore(path) as store:
         done = store.iterations()
         if schedule.next(done) is None:  # complete: the store alone says so
@@ -140,7 +140,7 @@ def _resume(args: argparse.Namespace, path: Path) -> int:
         f"({', '.join(map(str, finished)) or 'none'}); the run continues at iteration "
         f"{len(finished)}"
     )
-    status = launch.run_in(largs, config, radio, args.dir)
+    status = launch.run_in(config)
     console.print(f"resume: {time.perf_counter() - started:.2f} s in all")
     return status
 

@@ -26,12 +26,14 @@ from __future__ import annotations
 import argparse
 import re
 import signal
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from fleetlink.options import BadInput, non_negative_int
 from fleetlink.secure import Deployment, read_deployment, write_deployment
 from fleetlink.session import RunKeyError, free_endpoint, read_key_file
+from ildmpc.scenario import Scenario
 from ildmpc.wire import Keys
 from orchestrator.fleet import Fault, Fleet, FleetConfig
 
@@ -115,9 +117,10 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
-    """Fill `config` from the options; bad input raises BadInput (before any file)."""
-    n, samples = config.scenario.n, config.scenario.samples
+def supervision_settings(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
+    """The FleetConfig fields these options set; bad input raises BadInput (before any
+    file is written)."""
+    n, samples = scenario.n, scenario.samples
     faults = []
     for flag, sig in (("kill", signal.SIGKILL), ("hang", signal.SIGSTOP)):
         for robot, q, k in getattr(args, flag, []):
@@ -143,6 +146,13 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             "--remote-agents: a remote agent needs its own credentials before the run; write "
             "a deployment with python -m fleetlink.secure and give --deployment"
         )
+    settings: dict[str, Any] = {
+        "remote": tuple(robot - 1 for robot in args.remote),
+        "faults": tuple(faults),
+        "max_restarts": args.max_restarts,
+        "lease_ms": args.lease,
+    }
+    key_file: Path | None = args.key_file
     if args.deployment is not None:
         if args.secure or args.zenoh_config is not None:
             raise BadInput(
@@ -165,37 +175,30 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
                 f"--listen: {args.listen}: the deployment is mutual TLS: give a tls/ endpoint"
             )
         if deployment.tls and args.listen is None:
-            config.listen = tls_endpoint(free_endpoint())
-        config.run_id = deployment.run_id
-        config.zenoh_config = deployment.router
-        config.child_configs = dict(deployment.clients)
-        if args.key_file is None and deployment.key_file is not None:
-            args.key_file = deployment.key_file
-        if args.remote and (deployment.key_file is None or args.key_file != deployment.key_file):
+            settings["listen"] = tls_endpoint(free_endpoint())
+        settings["run_id"] = deployment.run_id
+        settings["zenoh_config"] = deployment.router
+        settings["child_configs"] = dict(deployment.clients)
+        if key_file is None:
+            key_file = deployment.key_file
+        if args.remote and (deployment.key_file is None or key_file != deployment.key_file):
             raise BadInput(
                 "--remote-agents: the remote agents' credentials come from the deployment's "
                 "master key: give a deployment written with its keys, and no other --key-file"
             )
-    config.remote = tuple(robot - 1 for robot in args.remote)
-    config.faults = faults
-    config.max_restarts = args.max_restarts
-    config.lease_ms = args.lease
-    if args.key_file is not None:
+    if key_file is not None:
         try:
-            config.key = read_key_file(args.key_file)
+            settings["key"] = read_key_file(key_file)
         except RunKeyError as exc:
             raise BadInput(str(exc)) from None
+    return settings
 
 
-def secure_deployment(
-    args: argparse.Namespace, config: FleetConfig, out: Path
-) -> Deployment | None:
-    """With --secure: write the run's credentials and access control under `out` and point
-    the router and every child at them."""
-    if not args.secure:
-        return None
-    # Mutual TLS on the router's endpoint: a tcp/ endpoint becomes the tls/ one of the same
-    # address, whose name the router's certificate carries.
+def secure_deployment(config: FleetConfig, out: Path) -> tuple[FleetConfig, Deployment]:
+    """--secure: write the run's credentials and access control under `out`; the config
+    that points the router and every child at them. Mutual TLS on the router's endpoint: a
+    tcp/ endpoint becomes the tls/ one of the same address, whose name the router's
+    certificate carries."""
     endpoint = tls_endpoint(config.listen or free_endpoint())
     host = endpoint[4:].rsplit(":", 1)[0].strip("[]")
     deployment = write_deployment(
@@ -204,10 +207,15 @@ def secure_deployment(
         config.scenario,
         tls_hosts=sorted({"127.0.0.1", "localhost", host}),
     )
-    config.listen = endpoint
-    config.zenoh_config = deployment.router
-    config.child_configs = dict(deployment.clients)
-    return deployment
+    return (
+        replace(
+            config,
+            listen=endpoint,
+            zenoh_config=deployment.router,
+            child_configs=dict(deployment.clients),
+        ),
+        deployment,
+    )
 
 
 def tls_endpoint(endpoint: str) -> str:

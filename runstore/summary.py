@@ -12,7 +12,7 @@ Across sessions: `restarts` are every session's, in order; `messages_rejected.or
 their sum (and per reason, `messages_rejected_by_reason`; the fleet's per reason come per
 iteration from the session that ran it); `sample_ms_p50/p99` over every session's samples;
 `wall_s` the sum of the sessions' wall times (a session killed before it ended records
-none); `run_id`, `endpoint` and `startup_s` are the last session's.
+none); `run_id`, `endpoint`, `startup_s` and `first_sample_s` are the last session's.
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
         endpoint=last.get("endpoint"),
         samples=meta["samples"],
         startup_s=last.get("startup_s"),
+        first_sample_s=last.get("first_sample_s"),
         sample_ms_p50=percentile(sample_ms, 50),
         sample_ms_p99=percentile(sample_ms, 99),
         messages_rejected={
