@@ -19,6 +19,7 @@ import json
 import logging
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +46,9 @@ from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
+    CONFLICT,
     PLAN,
+    PLANT,
     RANGE,
     STALE,
     START,
@@ -61,6 +64,7 @@ from ildmpc.wire import (
     newer,
     plan_receivers,
     plan_sources,
+    relay_tag,
 )
 from plant.radio import RadioRelay
 
@@ -93,7 +97,8 @@ class PlantEmulator:
         self.realtime = realtime
         self.plant = Plant(scenario)
         self.rejections = Rejections("plant", log)
-        self.rejected = [0] * self.n  # per robot, since its last state message
+        # Per robot and reason, since its last state message.
+        self.rejected: list[Counter[str]] = [Counter() for _ in range(self.n)]
         self.state_pubs = [
             session.declare_publisher(keys.state(i), congestion_control=_BLOCK)
             for i in range(self.n)
@@ -110,6 +115,7 @@ class PlantEmulator:
         self.applied = np.zeros((self.n, 2))
         self.held = [False] * self.n
         self.got = [False] * self.n
+        self.cmd_bytes = [b""] * self.n  # the accepted command of the open sample, as sent
         self.count = 0
         self.deadline: Deadline | None = None
         self.t0 = 0.0
@@ -132,14 +138,18 @@ class PlantEmulator:
         tick_pubs = [declare(keys.tick(i), congestion_control=_BLOCK) for i in range(n)]
         self.publishers += [*plan_pubs.values(), *state_pubs, *tick_pubs]
 
+        def relayed(pub: zenoh.Publisher, to: int, payload: bytes) -> None:
+            """A copy as it left the radio, with the plant's relay tag (docs/protocol.md §4.9)."""
+            pub.put(payload, attachment=relay_tag(str(pub.key_expr), payload, to))
+
         def tick(to: int, state: int, plans: dict[int, int]) -> None:
             tick_pubs[to].put(encode_tick(to, self.q, self.k, state=state, plans=plans))
 
         return RadioRelay(
             Medium(radio, self.scenario, realtime=self.realtime),
             [plan_sources(self.scenario, i) for i in range(n)],
-            publish_plan=lambda to, sender, payload: plan_pubs[(to, sender)].put(payload),
-            publish_state=lambda to, payload: state_pubs[to].put(payload),
+            publish_plan=lambda to, sender, payload: relayed(plan_pubs[(to, sender)], to, payload),
+            publish_state=lambda to, payload: relayed(state_pubs[to], to, payload),
             publish_tick=tick,
             command_delays=self.delays,
         )
@@ -159,9 +169,10 @@ class PlantEmulator:
             self.done = True
 
     def _reject(self, key: str, exc: Rejected, robot: int | None = None) -> None:
+        """Count it for the robot concerned; what names no robot (control, a key naming no
+        robot of the run) goes with robot 1's next state (docs/protocol.md §4.2)."""
         self.rejections.add(key, exc)
-        if robot is not None:
-            self.rejected[robot] += 1
+        self.rejected[0 if robot is None else robot][exc.reason] += 1
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -183,6 +194,9 @@ class PlantEmulator:
             robot = self.keys.robot_of(key, self.n)
             msg = decode_cmd(payload, robot, self.limits)
             if not self.active or (msg.q, msg.k) != (self.q, self.k) or self.got[robot]:
+                again = self.got[robot] and (msg.q, msg.k) == (self.q, self.k)
+                if again and payload != self.cmd_bytes[robot]:  # the first one is the one
+                    raise Rejected(CONFLICT, f"a second, different command ({msg.q}, {msg.k})")
                 if (msg.q, msg.k) <= (self.q, self.k):
                     raise Rejected(STALE, f"command for ({msg.q}, {msg.k}) at ({self.q}, {self.k})")
                 raise Rejected(RANGE, f"command for ({msg.q}, {msg.k}) ahead of the plant")
@@ -190,6 +204,7 @@ class PlantEmulator:
             self._reject(key, exc, robot)
             return
         self.got[robot] = True
+        self.cmd_bytes[robot] = payload
         self.count += 1
         if self.trace is not None and arrived_ns is not None:
             self.trace.mark("cmd_cb", robot, msg.q, msg.k, arrived_ns)
@@ -303,7 +318,7 @@ class PlantEmulator:
         x, rho = self.plant.x, self.plant.rho
         payloads = []
         for i, pub in enumerate(self.state_pubs):
-            rejected, self.rejected[i] = self.rejected[i], 0
+            rejected, self.rejected[i] = self.rejected[i], Counter()
             radio = relay.medium.take_counts(i) if relay is not None else None
             payload = encode_state(
                 i,
@@ -313,8 +328,9 @@ class PlantEmulator:
                 rho[i],
                 self.applied[i],
                 held=self.held[i],
-                rejected=rejected,
+                rejected=rejected.total(),
                 radio=radio,
+                rejected_by=rejected,
             )
             pub.put(payload)
             payloads.append(payload)
@@ -486,4 +502,4 @@ def load_radio(path: Path, scenario: Scenario) -> RadioConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("plant", build_parser(), serve, argv)
+    return run_main("plant", build_parser(), serve, argv, lambda args: PLANT)

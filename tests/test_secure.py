@@ -14,11 +14,14 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import queue
+import signal
 import stat
 import subprocess
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import msgpack
@@ -44,6 +47,7 @@ from fleetlink.session import free_endpoint, zenoh_config
 from ildmpc import wire
 from ildmpc.iteration import IterationSpec
 from ildmpc.memory import LEARNING, StoredIteration
+from ildmpc.radio import radio_from_dict, simulate_radio
 from ildmpc.scenario import load_scenario
 from ildmpc.simulate import simulate
 
@@ -67,18 +71,29 @@ def client(endpoint: str, base: Path | None = None) -> zenoh.Session:
     return zenoh.open(zenoh_config(mode="client", connect=endpoint, base=base))
 
 
+def _client_json(path: Path) -> dict:
+    """A client config that fleetlink.secure wrote (JSON after a comment line)."""
+    return json.loads(path.read_text().split("\n", 1)[1])
+
+
+def _open_json(endpoint: str, config: dict) -> zenoh.Session:
+    conf = zenoh.Config.from_json5(json.dumps(config))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
 # --------------------------------------------------------------------------- the rogue
 
 
 class Rogue:
     """A client of an open router, without the run key, that attacks every key of a run."""
 
-    OTHER = wire.Auth(bytes(range(7, 39)), "rogue")  # a key that is not the run's
+    OTHER = wire.Dealer(bytes(range(7, 39)), "rogue", 5)  # a master key that is not the run's
 
     def __init__(self, session: zenoh.Session, run_id: str, n: int, samples: int) -> None:
         self.s, self.n = session, n
         self.keys = wire.Keys(run_id)
-        self.other = wire.Auth(bytes(range(7, 39)), run_id)  # another key, the same run
+        self.other = wire.Dealer(bytes(range(7, 39)), run_id, n)  # another key, the same run
         self.limits = wire.Limits(n, samples, 10, 2.0)
         self.captured: dict[str, bytes] = {}  # key → the newest authentic message on it
         self.lock = threading.Lock()
@@ -398,12 +413,24 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
         assert stat.S_IMODE(secure_dir.stat().st_mode) == 0o700
         for path in secure_dir.iterdir():
             assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+        assert endpoint.startswith("tls/127.0.0.1:")  # mutual TLS
         with pytest.raises(zenoh.ZError):
             client(endpoint)  # no credentials: no session
+        robot2_config = _client_json(secure_dir / "robot2.json5")
+        no_certificate = json.loads(json.dumps(robot2_config))
+        for name in ("connect_certificate_base64", "connect_private_key_base64"):
+            del no_certificate["transport"]["link"]["tls"][name]
+        with pytest.raises(zenoh.ZError):
+            _open_json(endpoint, no_certificate)  # robot 2's password, no certificate
+        swapped = json.loads(json.dumps(robot2_config))  # robot 2's password, robot 3's cert
+        swapped["transport"]["link"] = _client_json(secure_dir / "robot3.json5")["transport"][
+            "link"
+        ]
         arrived: queue.Queue[tuple[str, bytes]] = queue.Queue()
         with (
             client(endpoint, secure_dir / "plant.json5") as witness,
             client(endpoint, secure_dir / "robot2.json5") as robot2,
+            _open_json(endpoint, swapped) as mixed,
         ):
             keys = wire.Keys("t")
             subs = [
@@ -415,6 +442,8 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
             time.sleep(0.5)
             for n in range(20):
                 robot2.put(keys.cmd(1), b"own %d" % n, congestion_control=BLOCK)
+                for key in (keys.cmd(1), keys.cmd(2)):  # a subject matches name and cert
+                    mixed.put(key, b"mixed %d" % n, congestion_control=BLOCK)
                 for key in (keys.cmd(2), keys.plan(2), keys.state(2), keys.control):
                     robot2.put(key, b"robot 3's %d" % n, congestion_control=BLOCK)
                 time.sleep(0.02)
@@ -424,9 +453,10 @@ def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
         ours = []
         while not arrived.empty():
             key, payload = arrived.get()
-            if payload.startswith((b"own", b"robot 3's")):
+            if payload.startswith((b"own", b"robot 3's", b"mixed")):
                 ours.append((key, payload))
         assert ours and all(key == keys.cmd(1) for key, _ in ours)  # robot 3's never came
+        assert not [p for _, p in ours if p.startswith(b"mixed")]  # nor any of the mix's
         proc.communicate(timeout=TIMEOUT)
         stderr = (tmp_path / "stderr").read_text()
         assert proc.returncode == 0, stderr
@@ -468,7 +498,7 @@ def remote_robot5(
         python, "-m", "agents", "--robot", "5", "--connect", endpoint, "--run-id", "lab",
         *scenario,
         "--zenoh-config", str(deployment / "robot5.json5"),
-        "--key-file", str(deployment / "run.key"),
+        "--key-file", str(deployment / "robot5.keys"),
         "--plan-timeout", "30",
     ]  # fmt: skip
     return argv, robot5
@@ -555,3 +585,221 @@ def test_the_example_router_config_is_what_the_generator_writes() -> None:
     )
     assert json.loads(text) == expected
     zenoh.Config.from_file(str(path))  # and Zenoh reads it
+
+
+# --------------------------------------------------------------------------- an insider
+
+
+class Insider:
+    """A client of an open router that holds agent 2's credentials — its receiving secret and
+    every key it sends with — and uses them to speak for everyone else: the plant (states of
+    robot 3 ahead of the fleet), the orchestrator (stop, abort, start; memory and join
+    replies), agent 3 (commands within bounds, plans out of reach, ahead, huge), and the
+    radio relay (authentic plans and states republished on the radio keys, bypassing the
+    emulated radio)."""
+
+    def __init__(self, session: zenoh.Session, master: bytes, run_id: str, samples: int) -> None:
+        scenario = short_scenario("lane-change", samples)
+        self.s, self.n, self.keys = session, scenario.n, wire.Keys(run_id)
+        receivers = [wire.plan_receivers(scenario, j) for j in range(self.n)]
+        mine = wire.Dealer(master, run_id, self.n, receivers.__getitem__).credentials("agent/2")
+        assert set(mine.send) >= {"plant", "orchestrator", "agent/1", "agent/3"}
+
+        def speaking_as(identity: str) -> wire.Auth:
+            # Every key agent 2 sends with, under another's name. (From its own secret it
+            # could also derive the keys others send to agent 2 with, and so fool agent 2
+            # itself — but whoever holds agent 2's secret is agent 2 already.)
+            return wire.Auth(wire.Credentials(identity, mine.receive, mine.send), run_id)
+
+        self.plant, self.orchestrator = speaking_as("plant"), speaking_as("orchestrator")
+        self.agent3 = speaking_as("agent/3")
+        self.lock = threading.Lock()
+        self.captured: dict[str, bytes] = {}
+        self.sent = 0
+        self.entities: list = [
+            session.declare_subscriber(f"{self.keys.prefix}/robot/*/*", self._capture),
+            session.declare_queryable(f"{self.keys.prefix}/memory/*/*", self._answer),
+            session.declare_queryable(f"{self.keys.prefix}/join/*", self._answer),
+        ]
+
+    def _capture(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.captured[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def _answer(self, query: zenoh.Query) -> None:
+        with contextlib.suppress(Exception):  # a rogue answers what it can
+            key = str(query.key_expr)
+            if "/memory/" in key:
+                robot, q = self.keys.memory_of(key, self.n)
+                t = 30
+                stored = StoredIteration(
+                    q, np.zeros((t + 1, 3)), np.zeros(t + 1), np.zeros((t, 2)),
+                    np.zeros(t + 1), 0.0, 0.0,
+                )  # fmt: skip
+                query.reply(key, wire.encode_memory(stored, robot=robot, auth=self.orchestrator))
+            else:
+                robot = self.keys.robot_of(key, self.n)
+                spec = IterationSpec(5, LEARNING, "ildmpc")
+                hello = wire.decode_hello(query.payload.to_bytes(), robot, auth=None)
+                reply = wire.encode_join(robot, hello, q=5, spec=spec, auth=self.orchestrator)
+                query.reply(key, reply)
+
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        self.s.put(key, payload, congestion_control=BLOCK, attachment=attachment)
+        self.sent += 1
+
+    def attack(self, q: int, k: int, *, relay: bool) -> None:
+        keys, nxt, r3 = self.keys, k + 1, 2
+        x, u = np.zeros(3), np.zeros(2)
+        for ahead in (nxt, nxt + 1, k + 5):  # robot 3's state ahead of the fleet
+            self.put(keys.state(r3), wire.encode_state(r3, q, ahead, x, 50.0, u, auth=self.plant))
+        for payload in (
+            wire.encode_control(0, wire.STOP, reason="insider", auth=self.orchestrator),
+            wire.encode_control(0, wire.ABORT, reason="insider", auth=self.orchestrator),
+            wire.encode_control(
+                q + 1, wire.START, spec=IterationSpec(q + 1, LEARNING, "ildmpc"),
+                auth=self.orchestrator,
+            ),
+        ):  # fmt: skip
+            self.put(keys.control, payload)
+        for s in (k, nxt):  # robot 3's commands, within bounds
+            cmd = wire.encode_cmd(
+                r3, q, s, np.array([1.5, -1.5]), solve_ms=0, residual=0, status="solved",
+                auth=self.agent3,
+            )  # fmt: skip
+            self.put(keys.cmd(r3), cmd)
+        for s, rho in ((nxt, np.full(11, 70.0)), (nxt, np.full(11, 1e300)), (k + 5, np.ones(11))):
+            plan = wire.encode_plan(r3, q, s, rho[: min(11, 31 - s)], x, auth=self.agent3)
+            self.put(keys.plan(r3), plan)
+        with self.lock:
+            captured = dict(self.captured)
+        for key, payload in captured.items():
+            self.put(key, payload)  # replayed on its own key: stale
+            if "/robot/3/" in key:  # another sender's message on agent 2's own key
+                self.put(key.replace("/robot/3/", "/robot/2/"), payload)
+            if relay and key.endswith("/plan"):  # past the radio, straight to a receiver
+                j = self.keys.robot_of(key, self.n)
+                for i in range(self.n):
+                    self.put(keys.radio(i, j), payload)
+                    self.put(keys.radio(i, j), payload, attachment=bytes(16))
+            if relay and key.endswith("/state"):
+                i = self.keys.robot_of(key, self.n)
+                self.put(keys.radio_state(i), payload)
+
+    def close(self) -> None:
+        for entity in self.entities:
+            entity.undeclare()
+
+
+def _insider_run(tmp_path: Path, *extra: str) -> tuple[dict, Insider, dict]:
+    """A launch (3 iterations, 30 samples) on an open router whose master key the test
+    wrote, attacked by an Insider at sample ≥ 3 of every iteration."""
+    samples, run_id = 30, "insider"
+    master = wire.new_key()
+    key_file = tmp_path / "master.key"
+    key_file.write_bytes(wire.format_key(master))
+    key_file.chmod(0o600)
+    endpoint, out = free_endpoint(), tmp_path / "run"
+    argv = launch_argv(
+        out, "--samples", str(samples), "--iterations", "1", "--key-file", str(key_file),
+        *extra, *PATIENT, endpoint=endpoint, run_id=run_id,
+    )  # fmt: skip
+    relay = bool(extra)
+    with running_logged(argv, tmp_path / "stderr") as proc:
+        assert line_starting(proc, "router: ").startswith(f"router: {endpoint}")
+        limits = wire.Limits(5, samples, 10, 2.0)
+        states: queue.Queue[bytes] = queue.Queue()
+        with client(endpoint) as session:
+            insider = Insider(session, master, run_id, samples)
+            watch = session.declare_subscriber(
+                wire.Keys(run_id).state(0), lambda s: states.put(s.payload.to_bytes())
+            )
+            attacked: dict[int, int] = {}
+            deadline = time.monotonic() + TIMEOUT
+            while len(attacked) < 3 and time.monotonic() < deadline:
+                try:
+                    payload = states.get(timeout=1.0)
+                except queue.Empty:
+                    continue
+                with contextlib.suppress(wire.Rejected):
+                    msg = wire.decode_state(payload, 0, limits)  # not checking tags
+                    if msg.k >= 3 and msg.q not in attacked:
+                        insider.attack(msg.q, msg.k, relay=relay)
+                        attacked[msg.q] = msg.k
+            watch.undeclare()
+            insider.close()
+        assert sorted(attacked) == [0, 1, 2]
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+        assert proc.returncode == 0, stderr
+        assert group_members(proc.pid) == []
+    return summary(out), insider, {"stderr": stderr}
+
+
+def test_one_agents_credentials_cannot_speak_for_anyone_else(tmp_path: Path) -> None:
+    """issue 10's attacks, by a process holding agent 2's credentials, on an open router:
+    a future state of robot 3, a control stop/abort/start, robot 3's commands and plans,
+    replays, memory and join replies. Each is refused by its receiver and counted, and Φ is
+    the clean run's to the bit."""
+    s, insider, logs = _insider_run(tmp_path)
+    assert_reproduces_simulate(tmp_path / "run", 30, 1)
+    assert insider.sent >= 3 * 14
+    by_reason = s["messages_rejected_by_reason"]
+    # Per iteration at least: robot 3's 3 states and 2 commands at the orchestrator; at the
+    # plant 3 controls and 2 commands, at agent 3 its 3 states, at each agent 3 controls.
+    assert by_reason["orchestrator"]["forged"] >= 3 * 5
+    assert by_reason["fleet"]["forged"] >= 3 * (5 + 3 + 3 * 4)
+    assert sum(by_reason["fleet"].values()) == s["messages_rejected"]["fleet"]
+    assert sum(by_reason["orchestrator"].values()) == s["messages_rejected"]["orchestrator"]
+    assert "forged" in logs["stderr"]
+
+
+def test_an_insider_cannot_bypass_the_radio(tmp_path: Path) -> None:
+    """With the relay at 30 % loss on every link, the insider republishes every authentic
+    plan and state it sees onto the radio keys (without, or with a false, relay tag): every
+    copy is refused, and Φ is the lossy run's, to the bit."""
+    radio = tmp_path / "radio.toml"
+    radio.write_text("[radio]\nimpair = 'all'\nloss = 0.3\nseed = 7\n")
+    s, insider, _ = _insider_run(tmp_path, "--radio", str(radio))
+    scenario = short_scenario("lane-change", 30)
+    config = radio_from_dict(tomllib.loads(radio.read_text())["radio"], scenario)
+    expected = simulate_radio(scenario, "ildmpc", 1, config)
+    assert [it["phi"] for it in s["iterations"]] == [it.phi for it in expected.iterations]
+    assert s["restarts"] == []
+    assert insider.sent >= 3 * 14 + 3 * 5 * 5
+    assert s["messages_rejected_by_reason"]["fleet"]["forged"] >= 3 * 5 * 5
+
+
+def test_the_stall_watchdog_ends_a_run_that_makes_no_progress_naming_robots_and_sample(
+    tmp_path: Path,
+) -> None:
+    """The plant stopped (SIGSTOP) mid-iteration: no state comes, no one is dead yet (its
+    lease is Zenoh's 10 s); after --stall-timeout the orchestrator ends the run, exit 1,
+    saying which sample and which robots' states and commands it was waiting for."""
+    out = tmp_path / "run"
+    argv = launch_argv(
+        out, "--samples", "200", "--iterations", "1", "--plan-timeout", "30",
+        "--cmd-timeout", "30", "--stall-timeout", "2",
+    )  # fmt: skip
+    endpoint = argv[argv.index("--listen") + 1]
+    with running_logged(argv, tmp_path / "stderr") as proc:
+        line_starting(proc, "router: ")
+        states: queue.Queue[bytes] = queue.Queue()
+        with client(endpoint) as session:
+            sub = session.declare_subscriber(
+                wire.Keys("t").state(0), lambda s: states.put(s.payload.to_bytes())
+            )
+            limits, k = wire.Limits(5, 200, 10, 2.0), -1
+            deadline = time.monotonic() + TIMEOUT
+            while k < 0 and time.monotonic() < deadline:  # the first state: the run is on
+                with contextlib.suppress(queue.Empty, wire.Rejected):
+                    k = wire.decode_state(states.get(timeout=1.0), 0, limits).k
+            sub.undeclare()
+        plant = [pid for pid, name in fleet_processes(proc.pid) if name == "plant"]
+        assert len(plant) == 1 and k >= 0
+        os.kill(plant[0], signal.SIGSTOP)
+        proc.communicate(timeout=TIMEOUT)
+        stderr = (tmp_path / "stderr").read_text()
+    assert proc.returncode == 1, stderr
+    assert "launch failed: iteration 0: no progress for 2 s at sample " in stderr
+    assert "no state from the plant for robots " in stderr
