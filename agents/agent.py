@@ -29,16 +29,16 @@ import argparse
 import itertools
 import logging
 import secrets
-import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from fleetlink.options import positive_seconds
+from fleetlink.options import BadInput, positive_seconds
 from fleetlink.session import (
-    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -50,22 +50,27 @@ from fleetlink.session import (
     run_main,
     zenoh_config,
 )
+from fleetlink.trace import Trace, trace_from_env
 from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
-from ildmpc.plans import NeighbourPlan
+from ildmpc.plans import NeighbourPlan, out_of_reach
 from ildmpc.radio import OwnState, decide
 from ildmpc.scenario import Scenario
 from ildmpc.wire import (
+    CONFLICT,
+    RANGE,
     STALE,
     START,
     Keys,
     Limits,
+    PlanMsg,
     Rejected,
     Rejections,
     StateMsg,
     TickMsg,
+    check_relay,
     decode_control,
     decode_join,
     decode_memory,
@@ -82,6 +87,8 @@ from ildmpc.wire import (
 log = logging.getLogger("agent")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+# Events of the relay's copies, which carry the plant's relay tag (fleetlink.session).
+RADIO_STATE, RADIO_PLAN = "radio state", "radio plan"
 # Queries go to every queryable on the key and every reply comes back unmerged: a rogue
 # queryable's forged reply is then one more reply to reject, never one that hides ours.
 _EVERY_REPLY = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
@@ -104,8 +111,10 @@ class Agent:
         plan_timeout: float,
         memory_timeout: float,
         relay: bool = False,
+        trace: Trace | None = None,
     ) -> None:
         self.scenario = scenario
+        self.trace = trace
         self.robot = robot
         self.keys = keys
         self.session = session
@@ -130,10 +139,16 @@ class Agent:
         self.next_k = 0  # the next sample to solve
         self.state: StateMsg | None = None
         self.state_seen: tuple[int, int] | None = None
+        self.state_bytes = b""  # the accepted state of state_seen, as sent
         # Plans received per source robot by their order (q, s) (s = −1: initial plan),
         # and the newest order seen; older arrivals are stale.
         self.buffer: dict[int, dict[tuple[int, int], NeighbourPlan]] = {j: {} for j in self.sources}
         self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.sources)
+        self.plan_bytes: dict[int, bytes] = {}  # the accepted plan of that order, as sent
+        # Per source robot, the most its ρ can move per sample beyond its rate: ‖C‖₁·u_max.
+        self.reach = {
+            j: float(np.abs(scenario.robots[j].C).sum()) * scenario.u_max for j in self.sources
+        }
         self.used: dict[int, NeighbourPlan] = dict(self.defaults)  # the plan last used
         self.deadline: Deadline | None = None
         self.done = False
@@ -154,9 +169,16 @@ class Agent:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "state":
+            if self.trace is not None and len(event) > 3:
+                self._traced_state(event[1], event[2], event[3])
+                return
             self._on_state(event[1], event[2])
         elif tag == "plan":
             self._on_plan(event[1], event[2], event[3])
+        elif tag == RADIO_STATE:  # a copy from the relay, with the plant's relay tag
+            self._on_state(event[1], event[2], event[3])
+        elif tag == RADIO_PLAN:
+            self._on_plan(event[1], event[2], event[3], event[4])
         elif tag == "control":
             self._on_control(event[1], event[2])
         elif tag == "tick":
@@ -181,17 +203,37 @@ class Agent:
             self.handle(event)
         return self.orchestrator_seen
 
-    def _on_state(self, key: str, payload: bytes) -> None:
+    def _check_relayed(self, key: str, payload: bytes, relay: bytes | bool | None) -> None:
+        """With the relay, a copy on a radio key counts only with the plant's relay tag
+        (`relay`; False: not a radio key's copy, e.g. the state in a join reply)."""
+        if self.relay and relay is not False:
+            check_relay(key, payload, relay if isinstance(relay, bytes) else None)
+
+    def _on_state(self, key: str, payload: bytes, relay: bytes | bool | None = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_state(payload, self.robot, self.limits)
             if not newer(msg.q, msg.k, self.state_seen) or msg.q < self.q:
+                if (msg.q, msg.k) == self.state_seen and payload != self.state_bytes:
+                    raise Rejected(CONFLICT, f"a second, different state ({msg.q}, {msg.k})")
                 raise Rejected(STALE, f"state ({msg.q}, {msg.k}) after {self.state_seen}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.state, self.state_seen = msg, (msg.q, msg.k)
+        self.state, self.state_seen, self.state_bytes = msg, (msg.q, msg.k), payload
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
+
+    def _traced_state(self, key: str, payload: bytes, arrived_ns: int) -> None:
+        assert self.trace is not None
+        dequeued = time.monotonic_ns()
+        self._on_state(key, payload)
+        s = self.state
+        if s is not None and s.q == self.q:
+            mark, i = self.trace.mark, self.robot
+            mark("state_cb", i, s.q, s.k, arrived_ns)
+            mark("state_deq", i, s.q, s.k, dequeued)
+            mark("state_ok", i, s.q, s.k)
 
     def _on_tick(self, key: str, payload: bytes) -> None:
         try:
@@ -203,17 +245,42 @@ class Agent:
             return
         self.tick, self.tick_seen = msg, (msg.q, msg.k)
 
-    def _on_plan(self, j: int, key: str, payload: bytes) -> None:
+    def _on_plan(self, j: int, key: str, payload: bytes, relay: bytes | None = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_plan(payload, j, self.limits)
             order = msg.order
             if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
+                if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
+                    raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
                 raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
+            self._check_plan(msg)
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.plan_seen[j] = order
+        self.plan_seen[j], self.plan_bytes[j] = order, payload
         self.buffer[j][order] = NeighbourPlan(msg.k, np.array(msg.rho), self.rates[j])
+
+    def _check_plan(self, msg: PlanMsg) -> None:
+        """Rejected(range) for a plan made ahead of this agent's clock — every state up to
+        the sample before it (with the relay: every tick up to it) reaches us first — or
+        one its robot cannot follow from ρ(0) with |U| ≤ u_max (docs/protocol.md §5)."""
+        if msg.q > self.q + 1 or (msg.q == self.q + 1 and not msg.initial):
+            raise Rejected(RANGE, f"plan {msg.order} ahead of iteration {self.q}")
+        seen = self.tick_seen if self.relay else self.state_seen
+        clock = seen[1] if seen is not None and seen[0] == msg.q else -1
+        if msg.q == self.q and not msg.initial and msg.k > clock + 1:
+            raise Rejected(RANGE, f"plan {msg.order} ahead of this agent's sample {clock}")
+        spec = self.scenario.robots[msg.robot]
+        why = out_of_reach(
+            np.asarray(msg.rho),
+            msg.k,
+            rho0=spec.rho0,
+            rate=spec.rho_rate,
+            step=self.reach[msg.robot],
+        )
+        if why is not None:
+            raise Rejected(RANGE, f"plan {msg.order} of robot {msg.robot + 1}: {why}")
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -252,11 +319,16 @@ class Agent:
         self.limits = Limits.of(self.scenario, delays)
         self.learner.delay = self.delay
 
-    def join(self, attempts: int = 3) -> bool:
+    def join(self, timeout: float, attempts: int = 3) -> bool:
         """Ask the orchestrator where the run is and join it there (or wait for the next
-        start). False if no valid reply came."""
+        start): at least `attempts` times, and again until `timeout` seconds have passed (a
+        fleet whose agents all start at once can keep a loaded orchestrator busy for longer
+        than one query's wait). False if no valid reply came."""
         key = self.keys.join(self.robot)
-        for attempt in range(attempts):
+        deadline = time.monotonic() + timeout
+        for attempt in itertools.count():
+            if attempt >= attempts and time.monotonic() >= deadline:
+                break
             nonce = secrets.token_bytes(16)
             replies = self.session.get(
                 key,
@@ -282,7 +354,7 @@ class Agent:
                     self._use_delays(msg.delays)
                     self._begin(msg.spec, joined_at=msg.k)
                     if msg.state is not None:
-                        self._on_state(key, msg.state)
+                        self._on_state(key, msg.state, relay=False)
                 return True
             log.warning("agent %d: no answer to its join query (try %d)", self.robot + 1, attempt)
         return False
@@ -435,30 +507,40 @@ class Agent:
 
     def _solve(self, k: int, x: np.ndarray, rho: float, *, stale: int, predicted: bool) -> None:
         """Decide at sample k from state (x, ρ) — for k + d with a command delay d — and
-        publish the plan and the command."""
+        publish the command and the plan."""
         c = self.controller
         assert c is not None
         t0 = time.perf_counter()
+        trace = self.trace
+        if trace is not None:
+            trace.mark("solve_begin", self.robot, self.q, k)
         self._take_plans(k)
         decision = decide(c, self.own, k, self.delay, x, rho, self.used, self.limits.samples)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
+        if trace is not None:
+            trace.mark("solve_end", self.robot, self.q, k)
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
-        self.cmd_pub.put(
-            encode_cmd(
-                self.robot,
-                self.q,
-                k,
-                decision.u,
-                solve_ms=solve_ms,
-                residual=0.0 if result is None else result.terminal_residual,
-                status=decision.status,
-                stale=stale,
-                rejected=self.rejections.take(),
-                predicted=predicted,
-            )
+        rejected = self.rejections.take_by_reason()
+        cmd = encode_cmd(
+            self.robot,
+            self.q,
+            k,
+            decision.u,
+            solve_ms=solve_ms,
+            residual=0.0 if result is None else result.terminal_residual,
+            status=decision.status,
+            stale=stale,
+            rejected=sum(rejected.values()),
+            predicted=predicted,
+            rejected_by=rejected,
         )
+        if trace is not None:
+            trace.mark("cmd_put", self.robot, self.q, k)
+        # The command first: the plant waits for every command of k before it steps; the
+        # plan is needed only at k + 1, and travels while the plant steps.
+        self.cmd_pub.put(cmd)
+        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
         self.solve_s += solve_ms / 1e3
@@ -523,46 +605,75 @@ def open_when_there(conf: zenoh.Config, endpoint: str, timeout: float) -> zenoh.
     raise AssertionError("unreachable")
 
 
-def serve(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class AgentOptions:
+    """The agent's command line, parsed and validated once (`agent_options`)."""
+
+    scenario: Scenario
+    robot: int  # 0-based
+    keys: Keys
+    connect: str
+    zenoh_config: Path | None
+    plan_timeout: float
+    memory_timeout: float
+    join_timeout: float
+    lease_ms: int
+    relay: bool
+
+
+def agent_options(args: argparse.Namespace) -> AgentOptions:
+    """Bad input raises BadInput (or ScenarioError): one line, exit status 2."""
     scenario = child_scenario(args)
     if not 1 <= args.robot <= scenario.n:
-        print(
-            f"python -m agents: error: --robot: {args.robot} is not a robot of "
-            f"{scenario.name} (1 … {scenario.n})",
-            file=sys.stderr,
+        raise BadInput(
+            f"--robot: {args.robot} is not a robot of {scenario.name} (1 … {scenario.n})"
         )
-        return EXIT_BAD_INPUT
-    robot = args.robot - 1
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
-        print(f"python -m agents: error: --run-id: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        raise BadInput(f"--run-id: {exc}") from None
+    # The lease this client announces is how long the router waits for a sign of it: a
+    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
+    if not 100 <= args.lease <= 600_000:
+        raise BadInput(f"--lease: {args.lease} ms is not 100 … 600000")
+    return AgentOptions(
+        scenario=scenario,
+        robot=args.robot - 1,
+        keys=keys,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        plan_timeout=args.plan_timeout,
+        memory_timeout=args.memory_timeout,
+        join_timeout=args.join_timeout,
+        lease_ms=args.lease,
+        relay=args.relay,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    return run_agent(agent_options(args))
+
+
+def run_agent(opts: AgentOptions) -> int:
+    scenario, robot, keys = opts.scenario, opts.robot, opts.keys
     # The learning step imports scipy.optimize on first use (ildmpc/learning.py): about
     # 0.3 s of CPU per agent. Done here, it is part of start-up; left to the first learning
     # iteration, every agent of the fleet would import it at the same moment and stall the
     # lockstep for about N × 0.3 s / cores (several seconds at N = 50 on two cores).
     import scipy.optimize  # noqa: F401
 
-    events = EventQueue()
-    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
-    # The lease this client announces is how long the router waits for a sign of it: a
-    # hung (stopped) agent loses its liveliness after it, not after Zenoh's default 10 s.
-    if not 100 <= args.lease <= 600_000:
-        print(
-            f"python -m agents: error: --lease: {args.lease} ms is not 100 … 600000",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
-    conf.insert_json5("transport/link/tx/lease", str(args.lease))
+    trace = trace_from_env(f"agent{robot + 1}")
+    events = EventQueue(stamped=trace is not None)
+    conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
+    conf.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
-    session = open_when_there(conf, args.connect, args.join_timeout)
+    session = open_when_there(conf, opts.connect, opts.join_timeout)
     if session is None:
         log.error(
             "agent %d: cannot connect to %s within %g s (--join-timeout)",
-            args.robot,
-            args.connect,
-            args.join_timeout,
+            robot + 1,
+            opts.connect,
+            opts.join_timeout,
         )
         return EXIT_FAILURE
     with session:
@@ -571,32 +682,41 @@ def serve(args: argparse.Namespace) -> int:
             robot,
             keys,
             session,
-            plan_timeout=args.plan_timeout,
-            memory_timeout=args.memory_timeout,
-            relay=args.relay,
+            plan_timeout=opts.plan_timeout,
+            memory_timeout=opts.memory_timeout,
+            relay=opts.relay,
+            trace=trace,
         )
-        state_key = keys.radio_state(robot) if args.relay else keys.state(robot)
+        state_key = keys.radio_state(robot) if opts.relay else keys.state(robot)
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
-            session.declare_subscriber(state_key, events.sample_handler("state")),
+            session.declare_subscriber(
+                state_key,
+                events.relay_handler(RADIO_STATE) if opts.relay else events.sample_handler("state"),
+            ),
             session.liveliness().declare_subscriber(
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
         for j in agent.sources:
-            key = keys.radio(robot, j) if args.relay else keys.plan(j)
-            subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
-        if args.relay:
+            key = keys.radio(robot, j) if opts.relay else keys.plan(j)
+            handler = (
+                events.relay_handler(RADIO_PLAN, j)
+                if opts.relay
+                else events.sample_handler("plan", j)
+            )
+            subs.append(session.declare_subscriber(key, handler))
+        if opts.relay:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
         try:
-            if not agent.await_orchestrator(events, args.join_timeout):
+            if not agent.await_orchestrator(events, opts.join_timeout):
                 raise AgentError(
-                    f"agent {args.robot}: no orchestrator of run {keys.run_id} within "
-                    f"{args.join_timeout:g} s (--join-timeout)"
+                    f"agent {robot + 1}: no orchestrator of run {keys.run_id} within "
+                    f"{opts.join_timeout:g} s (--join-timeout)"
                 )
-            if not agent.join():
-                raise AgentError(f"agent {args.robot}: the orchestrator never answered its join")
+            if not agent.join(opts.join_timeout):
+                raise AgentError(f"agent {robot + 1}: the orchestrator never answered its join")
             while not agent.done:
                 event = events.get(agent.timeout())
                 if event is not None:
@@ -609,9 +729,11 @@ def serve(args: argparse.Namespace) -> int:
             token.undeclare()
             for entity in [*subs, agent.cmd_pub, agent.plan_pub]:
                 entity.undeclare()
+            if trace is not None:
+                trace.write()
         log.info(
             "agent %d: cpu %.2f s, in step %.2f s, solving %.2f s",
-            args.robot,
+            robot + 1,
             time.process_time(),
             agent.busy_s,
             agent.solve_s,
@@ -620,4 +742,4 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("agent", build_parser(), serve, argv)
+    return run_main("agent", build_parser(), serve, argv, lambda args: f"agent/{args.robot}")

@@ -34,7 +34,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +50,7 @@ from fleetlink.session import (
     free_endpoint,
     zenoh_config,
 )
+from fleetlink.zygote import ForkedProcess, ZygoteClient, ZygoteError
 from ildmpc.controllers.base import failed
 from ildmpc.iteration import IterationSpec, Schedule
 from ildmpc.memory import Iteration, RobotTrajectory
@@ -59,32 +60,42 @@ from ildmpc.simulate import RunResult
 from ildmpc.wire import (
     ABORT,
     CMD,
+    CONFLICT,
+    ORCHESTRATOR,
+    PLANT,
     RANGE,
     STALE,
     START,
     STATE,
     STOP,
-    Auth,
+    Dealer,
     Keys,
     Limits,
     Rejected,
     Rejections,
+    agent_name,
     decode_cmd,
     decode_hello,
     decode_state,
     encode_control,
     encode_join,
     encode_memory,
-    format_key,
+    format_credentials,
     new_key,
+    plan_sources,
 )
 from runstore.store import IterationStore
 
 log = logging.getLogger("orchestrator.fleet")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+_PIPE_BYTES = 65536  # Linux's pipe capacity: credentials are written before the child runs
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+# What the zygote imports once for every child, and the module whose main each runs.
+_ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
+_MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
 
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
@@ -114,16 +125,18 @@ class Fault:
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class FleetConfig:
+    """What the networked run needs, validated (orchestrator/launch.py builds it once)."""
+
     scenario: Scenario
-    scenario_argv: list[str]  # makes a child build exactly `scenario`
+    scenario_argv: tuple[str, ...]  # makes a child build exactly `scenario`
     controller: str
     iterations: int
     run_id: str
     listen: str | None = None  # None: tcp/127.0.0.1:<a free port>
     zenoh_config: Path | None = None  # the router's base config (e.g. deploy/, --secure)
-    child_configs: dict[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
+    child_configs: Mapping[str, Path] = field(default_factory=dict)  # "plant", "robot3": base
     realtime: bool = False
     relay: bool = False
     radio: Path | None = None  # the radio's impairments for the plant (implies the relay)
@@ -136,16 +149,17 @@ class FleetConfig:
     key: bytes | None = None  # the run's message-authentication key (None: a fresh one)
     max_restarts: int = 3  # agent restarts allowed in the run
     lease_ms: int = 1000  # the agents' Zenoh lease: how soon a hung agent is seen
-    faults: Sequence[Fault] = ()
+    faults: tuple[Fault, ...] = ()
     remote: tuple[int, ...] = ()  # 0-based robots whose agents run elsewhere (not spawned)
     verbose: int = 0
+    zygote: bool = True  # fork the children from one that imported them (fleetlink/zygote)
 
 
 @dataclass
 class Child:
     name: str  # "plant", "agent 3"
     token: str  # its liveliness key
-    proc: subprocess.Popen | None  # None: a remote agent, not ours to start or kill
+    proc: subprocess.Popen | ForkedProcess | None  # None: a remote agent, not ours to start
     robot: int | None = None  # 0-based, for an agent
     generation: int = 0  # 0: the first process of this role; n: its n-th replacement
     state: str = STARTING
@@ -189,6 +203,19 @@ class Restart:
         }
 
 
+def _stalled_on(col: _Collector, k: int) -> str:
+    """Which robots a stalled iteration waits for at sample k: whose state of k has not come,
+    and whose command for k − 1 (what the plant needs to step) had not either."""
+    if k >= col.got_state.shape[1]:
+        return ""
+    states = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_state[:, k]))
+    cmds = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_cmd[:, k - 1])) if k else ""
+    text = f": no state from the plant for robots {states}" if states else ""
+    if cmds:
+        text += f"; no command for sample {k - 1} from robots {cmds}"
+    return text
+
+
 @dataclass
 class _Collector:
     """One iteration's trajectories as they come in."""
@@ -222,9 +249,12 @@ class _Collector:
         self.predicted = [0] * n
         self.radio: list[Counter[str]] = [Counter() for _ in range(n)]
         self.rejected = [0] * n
+        self.rejected_by: Counter[str] = Counter()  # what the fleet rejected, per reason
         self.states_left = n * (t + 1)
         self.cmds_left = n * t
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
+        self.cmd_bytes: list[dict[int, bytes]] = [{} for _ in range(n)]  # accepted, by k
+        self.complete = -1  # the newest sample with every robot's state
 
     def settle_cmd(self, i: int, k: int) -> None:
         if not self.cmd_done[i, k]:
@@ -260,8 +290,19 @@ class Fleet:
         self.n = config.scenario.n
         self.limits = Limits.of(config.scenario, config.command_delays)
         self.keys = Keys(config.run_id)
+        # The run's master key: every process's credentials are derived from it, and each
+        # child gets only its own (docs/protocol.md §4.9).
         self.key = config.key if config.key is not None else new_key()
-        self.auth = Auth(self.key, config.run_id)
+        sources = [set(plan_sources(self.scenario, i)) for i in range(self.n)]
+        receivers = [[i for i in range(self.n) if j in sources[i]] for j in range(self.n)]
+        readers: list[list[int]] = [[] for _ in range(self.n)]  # of memory/<j>/*, besides j
+        for i in range(self.n):
+            for j in sorted({j for j, _ in self.scenario.coupling_terms(i, True)} - {i}):
+                readers[j].append(i)
+        self.dealer = Dealer(
+            self.key, config.run_id, self.n, receivers.__getitem__, readers.__getitem__
+        )
+        self.auth = self.dealer.auth(ORCHESTRATOR)
         self.events = EventQueue()
         self.rejections = Rejections("orchestrator", log)
         self.children: list[Child] = []  # the current process of each role
@@ -274,6 +315,8 @@ class Fleet:
         self._phase = "start-up"
         self._sample_ms: list[float] = []
         self.startup_s: float | None = None  # run() called → plant up and every agent joined
+        self.first_sample_s: float | None = None  # run() called → the first state of sample 0
+        self._started = 0.0
         self._running: tuple[IterationSpec, _Collector] | None = None
         self._upcoming: int | None = None  # the iteration about to run (between iterations)
         self._sample: int | None = None  # the newest sample seen in the running iteration
@@ -281,7 +324,11 @@ class Fleet:
         # robot → the fault sent to its agent, and when
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
+        self.rejected_by: dict[int, Counter[str]] = {}  # per iteration: the fleet's, per reason
+        self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
+        self._on_up: Callable[[int, int], None] = lambda up, total: None
+        self._on_sample: Callable[[int, int], None] = lambda q, k: None
 
     # ------------------------------------------------------------------ the run
 
@@ -291,14 +338,24 @@ class Fleet:
         on_ready: Callable[[str], None] = lambda endpoint: None,
         on_iteration: Callable[[Iteration], None] = lambda it: None,
         on_event: Callable[[str], None] = lambda text: None,
+        on_up: Callable[[int, int], None] | None = None,
+        on_sample: Callable[[int, int], None] | None = None,
         previous: Sequence[Iteration] = (),
     ) -> RunResult:
-        """Run the schedule from after `previous` (finished iterations, for a resume)."""
-        start = time.perf_counter()
+        """Run the schedule from after `previous` (finished iterations, for a resume).
+        `on_up(up, total)`: processes up of those started, while waiting for them;
+        `on_sample(q, k)`: the first state of sample k of iteration q is in."""
+        start = self._started = time.perf_counter()
         cfg = self.config
         self._on_event = on_event
+        if on_up is not None:
+            self._on_up = on_up
+        if on_sample is not None:
+            self._on_sample = on_sample
         result = RunResult(self.scenario, cfg.controller, list(previous))
         try:
+            if cfg.zygote:  # its imports overlap with the router's opening
+                self._zygote = ZygoteClient(_ZYGOTE_PRELOAD, self._child_env())
             self._open()
             on_ready(self.endpoint)
             self._spawn()
@@ -420,12 +477,26 @@ class Fleet:
         child.generation = generation
         return child
 
+    def _child_env(self) -> dict[str, str]:
+        return {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
-        """Start a child with the run key on a pipe it inherits (`--key-fd`)."""
-        env = {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
+        """Start a child with its credentials (and no one else's) on a pipe it inherits
+        (`--key-fd`): forked by the zygote, or a fresh interpreter without one."""
+        identity = PLANT if robot is None else agent_name(robot)
+        secret = format_credentials(self.dealer.credentials(identity))
+        if self._zygote is not None:
+            try:
+                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], secret)
+            except ZygoteError as exc:
+                raise FleetFailure(f"cannot start {name}: {exc}") from None
+            return self._started_child(name, token, proc, robot)
+        env = self._child_env()
         read, write = os.pipe()
         try:
-            os.write(write, format_key(self.key))  # far below a pipe's capacity
+            if len(secret) > _PIPE_BYTES:
+                raise ValueError(f"{identity}'s credentials do not fit a pipe ({len(secret)} B)")
+            os.write(write, secret)
             os.close(write)
             write = -1
             proc = subprocess.Popen(
@@ -439,6 +510,15 @@ class Fleet:
             os.close(read)
             if write >= 0:
                 os.close(write)
+        return self._started_child(name, token, proc, robot)
+
+    def _started_child(
+        self,
+        name: str,
+        token: str,
+        proc: subprocess.Popen | ForkedProcess,
+        robot: int | None,
+    ) -> Child:
         child = Child(name, token, proc, robot)
         threading.Thread(
             target=self._watch, args=(child,), name=f"watch {name}", daemon=True
@@ -456,7 +536,9 @@ class Fleet:
         if not waiting:
             return
         deadline = Deadline(self.config.startup_timeout)
+        total = len(self.children)
         while waiting := [c for c in self.children if c.state != UP]:
+            self._on_up(total - len(waiting), total)
             event = self.events.get(deadline.left())
             if event is None:
                 names = ", ".join(c.name for c in waiting)
@@ -465,6 +547,7 @@ class Fleet:
                     "token or no join)"
                 )
             self._common(event)
+        self._on_up(total, total)
         if phase == "start-up":
             self._phase = "running"
             log.info(
@@ -658,7 +741,8 @@ class Fleet:
                         break
                     k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
                     raise FleetFailure(
-                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample {k_done}"
+                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample "
+                        f"{k_done}{_stalled_on(col, k_done)}"
                     )
                 tag = event[0]
                 if tag == "state":
@@ -668,8 +752,11 @@ class Fleet:
                         states_at[k] += 1
                         if states_at[k] == 1:
                             first_at[k] = time.perf_counter()
+                            if self.first_sample_s is None:
+                                self.first_sample_s = first_at[k] - self._started
                             self._sample = k
                             self._inject(q, k)
+                            self._on_sample(q, k)
                         if states_at[k] == n and k > 0:
                             self._sample_ms.append((time.perf_counter() - first_at[k - 1]) * 1e3)
                 elif tag == "cmd":
@@ -683,6 +770,7 @@ class Fleet:
         finally:
             self._running, self._sample = None, None
         it = Iteration(q, spec.kind, spec.controller, col.trajectories(), params=dict(spec.params))
+        self.rejected_by[q] = col.rejected_by
         log.info("iteration %d collected in %.2f s", q, time.perf_counter() - started)
         return it.evaluate(self.scenario)
 
@@ -706,12 +794,20 @@ class Fleet:
             msg = decode_state(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_state[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and (msg.x != list(col.x[i, msg.k]) or msg.rho != col.rho[i, msg.k]):
+                    reason = CONFLICT  # the first authentic state of (q, k) is the one
                 raise Rejected(reason, f"state ({msg.q}, {msg.k}) during iteration {q}")
+            if msg.k > col.complete + 1:  # the plant sends every state of k before any of k+1
+                raise Rejected(RANGE, f"state ({q}, {msg.k}) before every state of {msg.k - 1}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return None
         k = msg.k
         col.got_state[i, k] = True
+        while (
+            col.complete + 1 < col.got_state.shape[1] and col.got_state[:, col.complete + 1].all()
+        ):
+            col.complete += 1
         col.states_left -= 1
         col.x[i, k] = msg.x
         col.rho[i, k] = msg.rho
@@ -721,6 +817,7 @@ class Fleet:
             if msg.held:
                 col.settle_cmd(i, k - 1)  # the plant held: a command for k − 1 never counts
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
         col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         latest = col.latest[i]
         if latest is None or k > latest[0]:
@@ -733,12 +830,15 @@ class Fleet:
             msg = decode_cmd(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_cmd[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and col.got_cmd[i, msg.k] and payload != col.cmd_bytes[i].get(msg.k):
+                    reason = CONFLICT  # the first authentic command of (q, k) is the one
                 raise Rejected(reason, f"command ({msg.q}, {msg.k}) during iteration {q}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
         k = msg.k
         col.got_cmd[i, k] = True
+        col.cmd_bytes[i][k] = payload
         col.settle_cmd(i, k)
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
@@ -746,6 +846,7 @@ class Fleet:
         col.stale[i] += msg.stale
         col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
 
     # ------------------------------------------------------------------ the end
 
@@ -777,6 +878,9 @@ class Fleet:
                     encode_control(0, ABORT, reason="orchestrator stopping", auth=self.auth)
                 )
         _reap(everyone)
+        if self._zygote is not None:
+            self._zygote.close()
+            self._zygote = None
         for entity in reversed(self._declared):
             with suppress(zenoh.ZError):
                 entity.undeclare()

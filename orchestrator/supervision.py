@@ -6,15 +6,17 @@
   agent when the first state of sample K of iteration Q reaches the orchestrator (for
   experiments and tests; q counts every iteration of the schedule, initial runs too);
 - `--lease MS`: the agents' Zenoh lease (a hung agent is dead after about this);
-- `--key-file FILE`: the run's message-authentication key (default: a fresh random one,
-  handed to the children on a pipe; a file for agents on other hosts);
+- `--key-file FILE`: the run's master key (default: a fresh random one), from which the
+  orchestrator derives each process's own credentials and hands each child only its own,
+  on a pipe (docs/protocol.md §4.9);
 - `--secure`: a locked-down router with per-run credentials and access control
   (fleetlink/secure.py), written to `<out>/secure/<run-id>/` with mode 0600;
 - `--deployment DIR`: a locked-down deployment written by `python -m fleetlink.secure`
-  (router config, credentials, run key, run id) — the multi-host setup of deploy/README.md;
+  (router config, credentials, master key, run id) — the multi-host setup of deploy/README.md;
 - `--remote-agents ROBOTS` (or `--remote`): robots whose agents run on other hosts
   (deploy/README.md): not started here; the run waits for them to join, and for a dead one
-  to come back.
+  to come back. Only with `--deployment` (with its keys): a remote agent's credentials
+  (`robot<i>.keys`) must exist before the run.
 
 Also what `resume` needs: the launch options as run metadata (`launch_options`).
 """
@@ -24,12 +26,14 @@ from __future__ import annotations
 import argparse
 import re
 import signal
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from fleetlink.options import BadInput, non_negative_int
 from fleetlink.secure import Deployment, read_deployment, write_deployment
-from fleetlink.session import RunKeyError, read_key_file
+from fleetlink.session import RunKeyError, free_endpoint, read_key_file
+from ildmpc.scenario import Scenario
 from ildmpc.wire import Keys
 from orchestrator.fleet import Fault, Fleet, FleetConfig
 
@@ -113,9 +117,10 @@ def add_supervision_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
-    """Fill `config` from the options; bad input raises BadInput (before any file)."""
-    n, samples = config.scenario.n, config.scenario.samples
+def supervision_settings(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
+    """The FleetConfig fields these options set; bad input raises BadInput (before any
+    file is written)."""
+    n, samples = scenario.n, scenario.samples
     faults = []
     for flag, sig in (("kill", signal.SIGKILL), ("hang", signal.SIGSTOP)):
         for robot, q, k in getattr(args, flag, []):
@@ -136,6 +141,18 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             "--remote-agents with --secure: remote agents need their credentials before the run; "
             "write one with python -m fleetlink.secure and give --deployment"
         )
+    if args.remote and args.deployment is None:
+        raise BadInput(
+            "--remote-agents: a remote agent needs its own credentials before the run; write "
+            "a deployment with python -m fleetlink.secure and give --deployment"
+        )
+    settings: dict[str, Any] = {
+        "remote": tuple(robot - 1 for robot in args.remote),
+        "faults": tuple(faults),
+        "max_restarts": args.max_restarts,
+        "lease_ms": args.lease,
+    }
+    key_file: Path | None = args.key_file
     if args.deployment is not None:
         if args.secure or args.zenoh_config is not None:
             raise BadInput(
@@ -153,35 +170,57 @@ def apply_supervision(args: argparse.Namespace, config: FleetConfig) -> None:
             raise BadInput(
                 f"--deployment: it is for {deployment.robots} robots, the scenario has {n}"
             )
-        config.run_id = deployment.run_id
-        config.zenoh_config = deployment.router
-        config.child_configs = dict(deployment.clients)
-        if args.key_file is None and deployment.key_file is not None:
-            args.key_file = deployment.key_file
-    config.remote = tuple(robot - 1 for robot in args.remote)
-    config.faults = faults
-    config.max_restarts = args.max_restarts
-    config.lease_ms = args.lease
-    if args.key_file is not None:
+        if deployment.tls and args.listen is not None and not args.listen.startswith("tls/"):
+            raise BadInput(
+                f"--listen: {args.listen}: the deployment is mutual TLS: give a tls/ endpoint"
+            )
+        if deployment.tls and args.listen is None:
+            settings["listen"] = tls_endpoint(free_endpoint())
+        settings["run_id"] = deployment.run_id
+        settings["zenoh_config"] = deployment.router
+        settings["child_configs"] = dict(deployment.clients)
+        if key_file is None:
+            key_file = deployment.key_file
+        if args.remote and (deployment.key_file is None or key_file != deployment.key_file):
+            raise BadInput(
+                "--remote-agents: the remote agents' credentials come from the deployment's "
+                "master key: give a deployment written with its keys, and no other --key-file"
+            )
+    if key_file is not None:
         try:
-            config.key = read_key_file(args.key_file)
+            settings["key"] = read_key_file(key_file)
         except RunKeyError as exc:
             raise BadInput(str(exc)) from None
+    return settings
 
 
-def secure_deployment(
-    args: argparse.Namespace, config: FleetConfig, out: Path
-) -> Deployment | None:
-    """With --secure: write the run's credentials and access control under `out` and point
-    the router and every child at them."""
-    if not args.secure:
-        return None
+def secure_deployment(config: FleetConfig, out: Path) -> tuple[FleetConfig, Deployment]:
+    """--secure: write the run's credentials and access control under `out`; the config
+    that points the router and every child at them. Mutual TLS on the router's endpoint: a
+    tcp/ endpoint becomes the tls/ one of the same address, whose name the router's
+    certificate carries."""
+    endpoint = tls_endpoint(config.listen or free_endpoint())
+    host = endpoint[4:].rsplit(":", 1)[0].strip("[]")
     deployment = write_deployment(
-        out / "secure" / config.run_id, Keys(config.run_id), config.scenario
+        out / "secure" / config.run_id,
+        Keys(config.run_id),
+        config.scenario,
+        tls_hosts=sorted({"127.0.0.1", "localhost", host}),
     )
-    config.zenoh_config = deployment.router
-    config.child_configs = dict(deployment.clients)
-    return deployment
+    return (
+        replace(
+            config,
+            listen=endpoint,
+            zenoh_config=deployment.router,
+            child_configs=dict(deployment.clients),
+        ),
+        deployment,
+    )
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """The tls/ endpoint of the address of `endpoint` (tcp/H:P → tls/H:P)."""
+    return "tls/" + endpoint.split("/", 1)[1]
 
 
 def launch_options(args: argparse.Namespace) -> dict[str, Any]:

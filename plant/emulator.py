@@ -17,17 +17,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from fleetlink.options import BadInput
 from fleetlink.session import (
-    EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
     Deadline,
@@ -39,12 +40,15 @@ from fleetlink.session import (
     run_main,
     zenoh_config,
 )
+from fleetlink.trace import Trace, trace_from_env
 from ildmpc.model import Plant
 from ildmpc.radio import Medium, RadioConfig, planned_delays, radio_from_dict
 from ildmpc.scenario import Scenario, ScenarioError
 from ildmpc.wire import (
     CMD,
+    CONFLICT,
     PLAN,
+    PLANT,
     RANGE,
     STALE,
     START,
@@ -60,6 +64,7 @@ from ildmpc.wire import (
     newer,
     plan_receivers,
     plan_sources,
+    relay_tag,
 )
 from plant.radio import RadioRelay
 
@@ -80,8 +85,10 @@ class PlantEmulator:
         cmd_timeout: float,
         realtime: bool,
         radio: RadioConfig | None,
+        trace: Trace | None = None,
     ) -> None:
         self.scenario = scenario
+        self.trace = trace
         self.keys = keys
         self.delays = planned_delays(radio, scenario, realtime=realtime)
         self.limits = Limits.of(scenario, self.delays)
@@ -90,7 +97,8 @@ class PlantEmulator:
         self.realtime = realtime
         self.plant = Plant(scenario)
         self.rejections = Rejections("plant", log)
-        self.rejected = [0] * self.n  # per robot, since its last state message
+        # Per robot and reason, since its last state message.
+        self.rejected: list[Counter[str]] = [Counter() for _ in range(self.n)]
         self.state_pubs = [
             session.declare_publisher(keys.state(i), congestion_control=_BLOCK)
             for i in range(self.n)
@@ -107,6 +115,7 @@ class PlantEmulator:
         self.applied = np.zeros((self.n, 2))
         self.held = [False] * self.n
         self.got = [False] * self.n
+        self.cmd_bytes = [b""] * self.n  # the accepted command of the open sample, as sent
         self.count = 0
         self.deadline: Deadline | None = None
         self.t0 = 0.0
@@ -129,14 +138,18 @@ class PlantEmulator:
         tick_pubs = [declare(keys.tick(i), congestion_control=_BLOCK) for i in range(n)]
         self.publishers += [*plan_pubs.values(), *state_pubs, *tick_pubs]
 
+        def relayed(pub: zenoh.Publisher, to: int, payload: bytes) -> None:
+            """A copy as it left the radio, with the plant's relay tag (docs/protocol.md §4.9)."""
+            pub.put(payload, attachment=relay_tag(str(pub.key_expr), payload, to))
+
         def tick(to: int, state: int, plans: dict[int, int]) -> None:
             tick_pubs[to].put(encode_tick(to, self.q, self.k, state=state, plans=plans))
 
         return RadioRelay(
             Medium(radio, self.scenario, realtime=self.realtime),
             [plan_sources(self.scenario, i) for i in range(n)],
-            publish_plan=lambda to, sender, payload: plan_pubs[(to, sender)].put(payload),
-            publish_state=lambda to, payload: state_pubs[to].put(payload),
+            publish_plan=lambda to, sender, payload: relayed(plan_pubs[(to, sender)], to, payload),
+            publish_state=lambda to, payload: relayed(state_pubs[to], to, payload),
             publish_tick=tick,
             command_delays=self.delays,
         )
@@ -146,7 +159,7 @@ class PlantEmulator:
     def handle(self, event: tuple) -> None:
         tag = event[0]
         if tag == "cmd":
-            self._on_cmd(event[1], event[2])
+            self._on_cmd(event[1], event[2], event[3] if len(event) > 3 else None)
         elif tag == "plan":
             self._on_plan(event[1], event[2])
         elif tag == "control":
@@ -156,9 +169,10 @@ class PlantEmulator:
             self.done = True
 
     def _reject(self, key: str, exc: Rejected, robot: int | None = None) -> None:
+        """Count it for the robot concerned; what names no robot (control, a key naming no
+        robot of the run) goes with robot 1's next state (docs/protocol.md §4.2)."""
         self.rejections.add(key, exc)
-        if robot is not None:
-            self.rejected[robot] += 1
+        self.rejected[0 if robot is None else robot][exc.reason] += 1
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -174,12 +188,15 @@ class PlantEmulator:
             log.info("control: %s (%s)", msg.command, msg.reason)
             self.done = True
 
-    def _on_cmd(self, key: str, payload: bytes) -> None:
+    def _on_cmd(self, key: str, payload: bytes, arrived_ns: int | None = None) -> None:
         robot = None
         try:
             robot = self.keys.robot_of(key, self.n)
             msg = decode_cmd(payload, robot, self.limits)
             if not self.active or (msg.q, msg.k) != (self.q, self.k) or self.got[robot]:
+                again = self.got[robot] and (msg.q, msg.k) == (self.q, self.k)
+                if again and payload != self.cmd_bytes[robot]:  # the first one is the one
+                    raise Rejected(CONFLICT, f"a second, different command ({msg.q}, {msg.k})")
                 if (msg.q, msg.k) <= (self.q, self.k):
                     raise Rejected(STALE, f"command for ({msg.q}, {msg.k}) at ({self.q}, {self.k})")
                 raise Rejected(RANGE, f"command for ({msg.q}, {msg.k}) ahead of the plant")
@@ -187,7 +204,11 @@ class PlantEmulator:
             self._reject(key, exc, robot)
             return
         self.got[robot] = True
+        self.cmd_bytes[robot] = payload
         self.count += 1
+        if self.trace is not None and arrived_ns is not None:
+            self.trace.mark("cmd_cb", robot, msg.q, msg.k, arrived_ns)
+            self.trace.mark("cmd_ok", robot, msg.q, msg.k)
         if self.relay is None:
             self.inputs[robot] = msg.u
             if self.count == self.n and not self.realtime:
@@ -276,9 +297,13 @@ class PlantEmulator:
         """The slot's wait is over: deliver what is due, then step (or, after slot −1,
         publish the states of sample 0)."""
         if self.relay is not None:
+            if self.trace is not None:
+                self.trace.mark("relay_begin", -1, self.q, self.k)
             # After the last slot no one decides again: its plans would only reach agents
             # that have moved on to the next iteration (and count them as stale).
             self.relay.close(self._now(), plans=self.k < self.samples - 1)
+            if self.trace is not None:
+                self.trace.mark("relay_end", -1, self.q, self.k)
             if self.k < 0:
                 self.k = 0
                 self.t0 = time.monotonic()
@@ -288,10 +313,12 @@ class PlantEmulator:
 
     def _publish_states(self) -> None:
         q, k, relay = self.q, self.k, self.relay
+        if self.trace is not None:
+            self.trace.mark("states_out", -1, q, k)
         x, rho = self.plant.x, self.plant.rho
         payloads = []
         for i, pub in enumerate(self.state_pubs):
-            rejected, self.rejected[i] = self.rejected[i], 0
+            rejected, self.rejected[i] = self.rejected[i], Counter()
             radio = relay.medium.take_counts(i) if relay is not None else None
             payload = encode_state(
                 i,
@@ -301,8 +328,9 @@ class PlantEmulator:
                 rho[i],
                 self.applied[i],
                 held=self.held[i],
-                rejected=rejected,
+                rejected=rejected.total(),
                 radio=radio,
+                rejected_by=rejected,
             )
             pub.put(payload)
             payloads.append(payload)
@@ -323,6 +351,8 @@ class PlantEmulator:
     def _step(self) -> None:
         """Apply every command for sample k (holding missing ones) and publish k+1."""
         relay = self.relay
+        if self.trace is not None:
+            self.trace.mark("step", -1, self.q, self.k)
         for i in range(self.n):
             if relay is None:
                 self.held[i] = not self.got[i]
@@ -364,31 +394,63 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def serve(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class PlantOptions:
+    """The plant's command line, parsed and validated once (`plant_options`)."""
+
+    scenario: Scenario
+    keys: Keys
+    connect: str
+    zenoh_config: Path | None
+    cmd_timeout: float
+    realtime: bool
+    radio: RadioConfig | None  # None: no relay
+
+
+def plant_options(args: argparse.Namespace) -> PlantOptions:
+    """Bad input raises BadInput (or ScenarioError): one line, exit status 2."""
     scenario = child_scenario(args)
     try:
         keys = Keys(args.run_id or "default")
     except ValueError as exc:
-        print(f"python -m plant: error: --run-id: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        raise BadInput(f"--run-id: {exc}") from None
     radio = load_radio(args.radio, scenario) if args.radio else None
     if radio is None and args.relay:
         radio = RadioConfig()
-    events = EventQueue()
-    conf = zenoh_config(mode="client", connect=args.connect, base=args.zenoh_config)
+    return PlantOptions(
+        scenario=scenario,
+        keys=keys,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        cmd_timeout=args.cmd_timeout,
+        realtime=args.realtime,
+        radio=radio,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    return run_plant(plant_options(args))
+
+
+def run_plant(opts: PlantOptions) -> int:
+    scenario, keys, radio = opts.scenario, opts.keys, opts.radio
+    trace = trace_from_env("plant")
+    events = EventQueue(stamped=trace is not None)
+    conf = zenoh_config(mode="client", connect=opts.connect, base=opts.zenoh_config)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        log.error("cannot connect to %s: %s", args.connect, exc)
+        log.error("cannot connect to %s: %s", opts.connect, exc)
         return EXIT_FAILURE
     with session:
         emulator = PlantEmulator(
             scenario,
             keys,
             session,
-            cmd_timeout=args.cmd_timeout,
-            realtime=args.realtime,
+            cmd_timeout=opts.cmd_timeout,
+            realtime=opts.realtime,
             radio=radio,
+            trace=trace,
         )
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
@@ -412,6 +474,8 @@ def serve(args: argparse.Namespace) -> int:
             token.undeclare()
             for entity in [*subs, *emulator.publishers]:
                 entity.undeclare()
+            if trace is not None:
+                trace.write()
         if emulator.relay is not None and emulator.relay.medium.config.active:
             log.info("radio: %s", emulator.relay.medium.totals)
         if emulator.rejections.total:
@@ -438,4 +502,4 @@ def load_radio(path: Path, scenario: Scenario) -> RadioConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("plant", build_parser(), serve, argv)
+    return run_main("plant", build_parser(), serve, argv, lambda args: PLANT)
