@@ -55,18 +55,22 @@ from ildmpc.controllers import RobotController, make_controller
 from ildmpc.iteration import IterationSpec
 from ildmpc.learning import RobotLearner
 from ildmpc.memory import StoredIteration
-from ildmpc.plans import NeighbourPlan
+from ildmpc.plans import NeighbourPlan, out_of_reach
 from ildmpc.radio import OwnState, decide
 from ildmpc.scenario import Scenario
 from ildmpc.wire import (
+    CONFLICT,
+    RANGE,
     STALE,
     START,
     Keys,
     Limits,
+    PlanMsg,
     Rejected,
     Rejections,
     StateMsg,
     TickMsg,
+    check_relay,
     decode_control,
     decode_join,
     decode_memory,
@@ -83,6 +87,8 @@ from ildmpc.wire import (
 log = logging.getLogger("agent")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+# Events of the relay's copies, which carry the plant's relay tag (fleetlink.session).
+RADIO_STATE, RADIO_PLAN = "radio state", "radio plan"
 # Queries go to every queryable on the key and every reply comes back unmerged: a rogue
 # queryable's forged reply is then one more reply to reject, never one that hides ours.
 _EVERY_REPLY = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
@@ -133,10 +139,16 @@ class Agent:
         self.next_k = 0  # the next sample to solve
         self.state: StateMsg | None = None
         self.state_seen: tuple[int, int] | None = None
+        self.state_bytes = b""  # the accepted state of state_seen, as sent
         # Plans received per source robot by their order (q, s) (s = −1: initial plan),
         # and the newest order seen; older arrivals are stale.
         self.buffer: dict[int, dict[tuple[int, int], NeighbourPlan]] = {j: {} for j in self.sources}
         self.plan_seen: dict[int, tuple[int, int] | None] = dict.fromkeys(self.sources)
+        self.plan_bytes: dict[int, bytes] = {}  # the accepted plan of that order, as sent
+        # Per source robot, the most its ρ can move per sample beyond its rate: ‖C‖₁·u_max.
+        self.reach = {
+            j: float(np.abs(scenario.robots[j].C).sum()) * scenario.u_max for j in self.sources
+        }
         self.used: dict[int, NeighbourPlan] = dict(self.defaults)  # the plan last used
         self.deadline: Deadline | None = None
         self.done = False
@@ -163,6 +175,10 @@ class Agent:
             self._on_state(event[1], event[2])
         elif tag == "plan":
             self._on_plan(event[1], event[2], event[3])
+        elif tag == RADIO_STATE:  # a copy from the relay, with the plant's relay tag
+            self._on_state(event[1], event[2], event[3])
+        elif tag == RADIO_PLAN:
+            self._on_plan(event[1], event[2], event[3], event[4])
         elif tag == "control":
             self._on_control(event[1], event[2])
         elif tag == "tick":
@@ -187,15 +203,24 @@ class Agent:
             self.handle(event)
         return self.orchestrator_seen
 
-    def _on_state(self, key: str, payload: bytes) -> None:
+    def _check_relayed(self, key: str, payload: bytes, relay: bytes | bool | None) -> None:
+        """With the relay, a copy on a radio key counts only with the plant's relay tag
+        (`relay`; False: not a radio key's copy, e.g. the state in a join reply)."""
+        if self.relay and relay is not False:
+            check_relay(key, payload, relay if isinstance(relay, bytes) else None)
+
+    def _on_state(self, key: str, payload: bytes, relay: bytes | bool | None = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_state(payload, self.robot, self.limits)
             if not newer(msg.q, msg.k, self.state_seen) or msg.q < self.q:
+                if (msg.q, msg.k) == self.state_seen and payload != self.state_bytes:
+                    raise Rejected(CONFLICT, f"a second, different state ({msg.q}, {msg.k})")
                 raise Rejected(STALE, f"state ({msg.q}, {msg.k}) after {self.state_seen}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.state, self.state_seen = msg, (msg.q, msg.k)
+        self.state, self.state_seen, self.state_bytes = msg, (msg.q, msg.k), payload
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
 
@@ -220,17 +245,42 @@ class Agent:
             return
         self.tick, self.tick_seen = msg, (msg.q, msg.k)
 
-    def _on_plan(self, j: int, key: str, payload: bytes) -> None:
+    def _on_plan(self, j: int, key: str, payload: bytes, relay: bytes | None = None) -> None:
         try:
+            self._check_relayed(key, payload, relay)
             msg = decode_plan(payload, j, self.limits)
             order = msg.order
             if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
+                if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
+                    raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
                 raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
+            self._check_plan(msg)
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
-        self.plan_seen[j] = order
+        self.plan_seen[j], self.plan_bytes[j] = order, payload
         self.buffer[j][order] = NeighbourPlan(msg.k, np.array(msg.rho), self.rates[j])
+
+    def _check_plan(self, msg: PlanMsg) -> None:
+        """Rejected(range) for a plan made ahead of this agent's clock — every state up to
+        the sample before it (with the relay: every tick up to it) reaches us first — or
+        one its robot cannot follow from ρ(0) with |U| ≤ u_max (docs/protocol.md §5)."""
+        if msg.q > self.q + 1 or (msg.q == self.q + 1 and not msg.initial):
+            raise Rejected(RANGE, f"plan {msg.order} ahead of iteration {self.q}")
+        seen = self.tick_seen if self.relay else self.state_seen
+        clock = seen[1] if seen is not None and seen[0] == msg.q else -1
+        if msg.q == self.q and not msg.initial and msg.k > clock + 1:
+            raise Rejected(RANGE, f"plan {msg.order} ahead of this agent's sample {clock}")
+        spec = self.scenario.robots[msg.robot]
+        why = out_of_reach(
+            np.asarray(msg.rho),
+            msg.k,
+            rho0=spec.rho0,
+            rate=spec.rho_rate,
+            step=self.reach[msg.robot],
+        )
+        if why is not None:
+            raise Rejected(RANGE, f"plan {msg.order} of robot {msg.robot + 1}: {why}")
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
@@ -304,7 +354,7 @@ class Agent:
                     self._use_delays(msg.delays)
                     self._begin(msg.spec, joined_at=msg.k)
                     if msg.state is not None:
-                        self._on_state(key, msg.state)
+                        self._on_state(key, msg.state, relay=False)
                 return True
             log.warning("agent %d: no answer to its join query (try %d)", self.robot + 1, attempt)
         return False
@@ -471,6 +521,7 @@ class Agent:
         self.own.commanded(k + self.delay, decision.u)
         result = decision.result
         solve_ms = 0.0 if result is None else result.solve_ms
+        rejected = self.rejections.take_by_reason()
         cmd = encode_cmd(
             self.robot,
             self.q,
@@ -480,8 +531,9 @@ class Agent:
             residual=0.0 if result is None else result.terminal_residual,
             status=decision.status,
             stale=stale,
-            rejected=self.rejections.take(),
+            rejected=sum(rejected.values()),
             predicted=predicted,
+            rejected_by=rejected,
         )
         if trace is not None:
             trace.mark("cmd_put", self.robot, self.q, k)
@@ -638,14 +690,22 @@ def run_agent(opts: AgentOptions) -> int:
         state_key = keys.radio_state(robot) if opts.relay else keys.state(robot)
         subs = [
             session.declare_subscriber(keys.control, events.sample_handler("control")),
-            session.declare_subscriber(state_key, events.sample_handler("state")),
+            session.declare_subscriber(
+                state_key,
+                events.relay_handler(RADIO_STATE) if opts.relay else events.sample_handler("state"),
+            ),
             session.liveliness().declare_subscriber(
                 keys.alive("orchestrator"), events.liveliness_handler(), history=True
             ),
         ]
         for j in agent.sources:
             key = keys.radio(robot, j) if opts.relay else keys.plan(j)
-            subs.append(session.declare_subscriber(key, events.sample_handler("plan", j)))
+            handler = (
+                events.relay_handler(RADIO_PLAN, j)
+                if opts.relay
+                else events.sample_handler("plan", j)
+            )
+            subs.append(session.declare_subscriber(key, handler))
         if opts.relay:
             subs.append(session.declare_subscriber(keys.tick(robot), events.sample_handler("tick")))
         token = session.liveliness().declare_token(keys.alive("agent", robot))
@@ -682,4 +742,4 @@ def run_agent(opts: AgentOptions) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main("agent", build_parser(), serve, argv)
+    return run_main("agent", build_parser(), serve, argv, lambda args: f"agent/{args.robot}")

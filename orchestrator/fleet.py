@@ -61,30 +61,36 @@ from ildmpc.simulate import RunResult
 from ildmpc.wire import (
     ABORT,
     CMD,
+    CONFLICT,
+    ORCHESTRATOR,
+    PLANT,
     RANGE,
     STALE,
     START,
     STATE,
     STOP,
-    Auth,
+    Dealer,
     Keys,
     Limits,
     Rejected,
     Rejections,
+    agent_name,
     decode_cmd,
     decode_hello,
     decode_state,
     encode_control,
     encode_join,
     encode_memory,
-    format_key,
+    format_credentials,
     new_key,
+    plan_sources,
 )
 from runstore.store import IterationStore
 
 log = logging.getLogger("orchestrator.fleet")
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+_PIPE_BYTES = 65536  # Linux's pipe capacity: credentials are written before the child runs
 # Single-threaded numerics in the children: n + 1 processes already share the cores.
 _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -199,6 +205,19 @@ class Restart:
         }
 
 
+def _stalled_on(col: _Collector, k: int) -> str:
+    """Which robots a stalled iteration waits for at sample k: whose state of k has not come,
+    and whose command for k − 1 (what the plant needs to step) had not either."""
+    if k >= col.got_state.shape[1]:
+        return ""
+    states = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_state[:, k]))
+    cmds = ", ".join(str(i + 1) for i in np.flatnonzero(~col.got_cmd[:, k - 1])) if k else ""
+    text = f": no state from the plant for robots {states}" if states else ""
+    if cmds:
+        text += f"; no command for sample {k - 1} from robots {cmds}"
+    return text
+
+
 @dataclass
 class _Collector:
     """One iteration's trajectories as they come in."""
@@ -229,8 +248,11 @@ class _Collector:
         self.predicted = [0] * n
         self.radio: list[Counter[str]] = [Counter() for _ in range(n)]
         self.rejected = [0] * n
+        self.rejected_by: Counter[str] = Counter()  # what the fleet rejected, per reason
         self.states_left = n * (t + 1)
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
+        self.cmd_bytes: list[dict[int, bytes]] = [{} for _ in range(n)]  # accepted, by k
+        self.complete = -1  # the newest sample with every robot's state
 
     def commands_missing(self, never_sent: set[int]) -> int:
         """Commands not in yet. Every agent sends one per sample, so each is coming —
@@ -270,8 +292,19 @@ class Fleet:
         self.n = config.scenario.n
         self.limits = Limits.of(config.scenario, config.command_delays)
         self.keys = Keys(config.run_id)
+        # The run's master key: every process's credentials are derived from it, and each
+        # child gets only its own (docs/protocol.md §4.9).
         self.key = config.key if config.key is not None else new_key()
-        self.auth = Auth(self.key, config.run_id)
+        sources = [set(plan_sources(self.scenario, i)) for i in range(self.n)]
+        receivers = [[i for i in range(self.n) if j in sources[i]] for j in range(self.n)]
+        readers: list[list[int]] = [[] for _ in range(self.n)]  # of memory/<j>/*, besides j
+        for i in range(self.n):
+            for j in sorted({j for j, _ in self.scenario.coupling_terms(i, True)} - {i}):
+                readers[j].append(i)
+        self.dealer = Dealer(
+            self.key, config.run_id, self.n, receivers.__getitem__, readers.__getitem__
+        )
+        self.auth = self.dealer.auth(ORCHESTRATOR)
         self.events = EventQueue()
         self.rejections = Rejections("orchestrator", log)
         self.children: list[Child] = []  # the current process of each role
@@ -294,6 +327,7 @@ class Fleet:
         # robot → the fault sent to its agent, and when
         self._fault_at: dict[int, tuple[Fault, float]] = {}
         self._nonces: set[bytes] = set()
+        self.rejected_by: dict[int, Counter[str]] = {}  # per iteration: the fleet's, per reason
         self._zygote: ZygoteClient | None = None
         self._on_event: Callable[[str], None] = lambda text: None
         self._on_up: Callable[[int, int], None] = lambda up, total: None
@@ -455,18 +489,22 @@ class Fleet:
         return {**os.environ, **_CHILD_ENV, PARENT_ENV: str(os.getpid())}
 
     def _start(self, name: str, token: str, argv: list[str], robot: int | None = None) -> Child:
-        """Start a child with the run key on a pipe it inherits (`--key-fd`): forked by the
-        zygote, or a fresh interpreter without one."""
+        """Start a child with its credentials (and no one else's) on a pipe it inherits
+        (`--key-fd`): forked by the zygote, or a fresh interpreter without one."""
+        identity = PLANT if robot is None else agent_name(robot)
+        secret = format_credentials(self.dealer.credentials(identity))
         if self._zygote is not None:
             try:
-                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], format_key(self.key))
+                proc = self._zygote.start(_MAINS[argv[2]], name, argv[3:], secret)
             except ZygoteError as exc:
                 raise FleetFailure(f"cannot start {name}: {exc}") from None
             return self._started_child(name, token, proc, robot)
         env = self._child_env()
         read, write = os.pipe()
         try:
-            os.write(write, format_key(self.key))  # far below a pipe's capacity
+            if len(secret) > _PIPE_BYTES:
+                raise ValueError(f"{identity}'s credentials do not fit a pipe ({len(secret)} B)")
+            os.write(write, secret)
             os.close(write)
             write = -1
             proc = subprocess.Popen(
@@ -719,7 +757,8 @@ class Fleet:
                         break
                     k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
                     raise FleetFailure(
-                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample {k_done}"
+                        f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample "
+                        f"{k_done}{_stalled_on(col, k_done)}"
                     )
                 tag = event[0]
                 if tag == "state":
@@ -748,6 +787,7 @@ class Fleet:
         finally:
             self._running, self._sample = None, None
         it = Iteration(q, spec.kind, spec.controller, col.trajectories(), params=dict(spec.params))
+        self.rejected_by[q] = col.rejected_by
         log.info("iteration %d collected in %.2f s", q, time.perf_counter() - started)
         return it.evaluate(self.scenario)
 
@@ -771,12 +811,20 @@ class Fleet:
             msg = decode_state(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_state[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and (msg.x != list(col.x[i, msg.k]) or msg.rho != col.rho[i, msg.k]):
+                    reason = CONFLICT  # the first authentic state of (q, k) is the one
                 raise Rejected(reason, f"state ({msg.q}, {msg.k}) during iteration {q}")
+            if msg.k > col.complete + 1:  # the plant sends every state of k before any of k+1
+                raise Rejected(RANGE, f"state ({q}, {msg.k}) before every state of {msg.k - 1}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return None
         k = msg.k
         col.got_state[i, k] = True
+        while (
+            col.complete + 1 < col.got_state.shape[1] and col.got_state[:, col.complete + 1].all()
+        ):
+            col.complete += 1
         col.states_left -= 1
         col.x[i, k] = msg.x
         col.rho[i, k] = msg.rho
@@ -784,6 +832,7 @@ class Fleet:
             col.u[i, k - 1] = msg.u
             col.held[i, k - 1] = msg.held
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
         col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         latest = col.latest[i]
         if latest is None or k > latest[0]:
@@ -796,18 +845,22 @@ class Fleet:
             msg = decode_cmd(payload, i, self.limits, auth=self.auth)
             if msg.q != q or col.got_cmd[i, msg.k]:
                 reason = RANGE if msg.q > q else STALE
+                if msg.q == q and col.got_cmd[i, msg.k] and payload != col.cmd_bytes[i].get(msg.k):
+                    reason = CONFLICT  # the first authentic command of (q, k) is the one
                 raise Rejected(reason, f"command ({msg.q}, {msg.k}) during iteration {q}")
         except Rejected as exc:
             self.rejections.add(key, exc)
             return
         k = msg.k
         col.got_cmd[i, k] = True
+        col.cmd_bytes[i][k] = payload
         col.solve_ms[i, k] = msg.solve_ms
         col.residual[i, k] = msg.residual
         col.failed[i] += failed(msg.status)
         col.stale[i] += msg.stale
         col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected
+        col.rejected_by.update(msg.rejected_by)
 
     # ------------------------------------------------------------------ the end
 

@@ -516,6 +516,9 @@ def _session_state(fleet: Fleet) -> dict[str, Any]:
         "first_sample_s": fleet.first_sample_s,
         "sample_ms": list(fleet.sample_ms),
         "messages_rejected": fleet.rejections.total,
+        # Per reason: the orchestrator's own, and per iteration what the fleet reported.
+        "messages_rejected_by_reason": dict(fleet.rejections.by_reason),
+        "fleet_rejected_by_reason": {str(q): dict(c) for q, c in fleet.rejected_by.items()},
         "restarts": restart_summary(fleet),
         # q → commands an iteration was closed without (JSON keys: strings)
         "commands_missing": {str(q): n for q, n in fleet.commands_missing.items()},

@@ -10,13 +10,16 @@ says what an uninterrupted run's says (restarts of iterations finished before th
 included), and a summary lost to a full disk is rebuilt by `resume`, the same.
 
 Across sessions: `restarts` are every session's, in order; `messages_rejected.orchestrator`
-their sum; `sample_ms_p50/p99` over every session's samples; `wall_s` the sum of the
-sessions' wall times (a session killed before it ended records none); `run_id`,
-`endpoint`, `startup_s` and `first_sample_s` are the last session's.
+their sum (and per reason, `messages_rejected_by_reason`; the fleet's per reason come per
+iteration from the session that ran it); `sample_ms_p50/p99` over every session's samples;
+`wall_s` the sum of the sessions' wall times (a session killed before it ended records
+none); `run_id`, `endpoint`, `startup_s` and `first_sample_s` are the last session's.
 """
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -43,6 +46,12 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
     walls = [s["wall_s"] for s in sessions if isinstance(s.get("wall_s"), int | float)]
     last = sessions[-1] if sessions else {}
     robots = [r for it in iterations for r in it.robots]
+    # Per iteration, the fleet's rejections per reason, as the session that ran it saw them.
+    fleet_by_reason: dict[int, dict[str, int]] = {}
+    for s in sessions:
+        for q, counts in (s.get("fleet_rejected_by_reason") or {}).items():
+            fleet_by_reason[int(q)] = counts
+    fleet_by_reason = {it.q: fleet_by_reason.get(it.q, {}) for it in iterations}
     summary = run_summary(
         scenario=meta["scenario"] if "scenario" in meta else _scenario_name(meta, store),
         controller=meta["controller"],
@@ -62,6 +71,10 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
             "orchestrator": int(sum(s.get("messages_rejected", 0) for s in sessions)),
             "fleet": int(sum(r.messages_rejected for r in robots)),
         },
+        messages_rejected_by_reason={
+            "orchestrator": _sum_counts(s.get("messages_rejected_by_reason") for s in sessions),
+            "fleet": _sum_counts(fleet_by_reason.values()),
+        },
         radio=meta.get("impairments"),
         command_delays=meta.get("command_delays"),
         restarts=restarts,
@@ -70,6 +83,7 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
     )
     for entry, it in zip(summary["iterations"], iterations, strict=True):
         entry["messages_rejected"] = int(sum(r.messages_rejected for r in it.robots))
+        entry["messages_rejected_by_reason"] = dict(fleet_by_reason[it.q])
         counts = [0] * len(it.robots)
         for r in restarts:
             if r.get("q") == it.q and 1 <= r.get("robot", 0) <= len(counts):
@@ -80,6 +94,14 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
             sum(s.get("commands_missing", {}).get(str(it.q), 0) for s in sessions)
         )
     return summary
+
+
+def _sum_counts(maps: Iterable[dict[str, int] | None]) -> dict[str, int]:
+    """Named counts added up (missing maps: none)."""
+    total: Counter[str] = Counter()
+    for counts in maps:
+        total.update(counts or {})
+    return dict(total)
 
 
 def _scenario_name(meta: dict[str, Any], store: IterationStore) -> str:
