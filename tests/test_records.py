@@ -37,10 +37,10 @@ def run_iteration(
         key=key,
         **config,
     )
-    auth = Auth(key, run_id)
     n, samples = SCENARIO.n, SCENARIO.samples
     with IterationStore(tmp_path / "memory.sqlite") as store:
         fleet = Fleet(fleet_config, store)
+        auth = fleet.dealer  # it tags a message as its sender (plant, agent i) would
         events: list[str] = []
         fleet._on_event = events.append
         try:
