@@ -12,7 +12,7 @@ import math
 import re
 import secrets
 import shutil
-import signal
+import sys
 import time
 import tomllib
 from collections.abc import Mapping
@@ -38,14 +38,10 @@ from fleetlink.options import (
     default_out,
     non_negative_int,
     positive_seconds,
+    run_directory,
 )
-from fleetlink.session import (
-    EXIT_FAILURE,
-    EXIT_OK,
-    Terminated,
-    add_zenoh_arguments,
-    install_signal_handlers,
-)
+from fleetlink.session import EXIT_FAILURE, EXIT_OK, add_zenoh_arguments
+from fleetlink.signals import Terminated, stop
 from fleetview.dashboard import Dashboard, FleetMonitor
 from fleetview.foxglove import add_foxglove_options, bridge_from_args
 from fleetview.watch import subscribe
@@ -250,7 +246,7 @@ def launch_config(args: argparse.Namespace) -> LaunchConfig:
     if not re.fullmatch(r"[A-Za-z0-9_\-]{1,64}", run_id):
         raise BadInput(f"--run-id: {run_id!r} must be 1–64 of A–Z a–z 0–9 _ -")
     radio = radio_from_args(args, scenario)
-    out = args.out or default_out("launch", scenario)
+    out = run_directory(args.out or default_out("launch", scenario))
     realtime = args.realtime
     fleet = FleetConfig(
         **{
@@ -329,9 +325,24 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    launch = launch_config(args)
-    with RunLock(launch.out, "launch"):  # before anything of the run is written
-        return run_in(launch)
+    """The run; a stop signal (SIGINT, SIGTERM, SIGHUP) at any moment stops every process,
+    keeps every finished iteration in the store (the run can be resumed) and exits with
+    128 + the signal's number."""
+    stop.install()  # the orchestrator's __main__ did already; in-process callers too
+    try:
+        launch = launch_config(args)
+        with RunLock(launch.out, "launch"):  # before anything of the run is written
+            return run_in(launch)
+    except Terminated as exc:
+        return _stopped(exc)
+
+
+def _stopped(exc: Terminated) -> int:
+    print(
+        f"launch: stopped by {exc.name}; every process stopped, every finished iteration stored",
+        file=sys.stderr,
+    )
+    return exc.exit_status
 
 
 def _without_source_paths(text: str) -> str:
@@ -342,12 +353,19 @@ def _without_source_paths(text: str) -> str:
 def run_in(launch: LaunchConfig) -> int:
     """The run of a validated configuration in `launch.out`, whose RunLock the caller holds
     (`run`, or `resume` with `launch.resuming`: then the store's run continues and its
-    metadata stays as stored)."""
+    metadata stays as stored). A stop signal: exit status 128 + n (see `run`)."""
+    try:
+        return _run_in(launch)
+    except Terminated as exc:
+        return _stopped(exc)
+
+
+def _run_in(launch: LaunchConfig) -> int:
     config, scenario, radio, out = launch.fleet, launch.scenario, launch.radio, launch.out
     resuming = launch.resuming
     console = Console(soft_wrap=True, highlight=False)
     errors = Console(stderr=True, soft_wrap=True, highlight=False)
-    install_signal_handlers()
+    stop.check()
 
     dash: Dashboard | None = None
     if console.is_terminal and launch.dashboard:
@@ -471,10 +489,9 @@ def run_in(launch: LaunchConfig) -> int:
             _record_outcome(store, f"failed: {exc}")
             errors.print(f"[red]launch failed:[/red] {exc}")
             return EXIT_FAILURE
-        except Terminated:
-            _record_outcome(store, "terminated (SIGTERM)")
-            errors.print("launch: terminated (SIGTERM); every process stopped")
-            return 128 + signal.SIGTERM
+        except Terminated as exc:
+            _record_outcome(store, f"stopped by {exc.name}")
+            raise
         store.update_session(outcome="done", wall_s=result.wall_s)
         summary = launch_summary(store, converged=result.converged)
     path = write_json(out / "summary.json", summary)
@@ -486,6 +503,7 @@ def run_in(launch: LaunchConfig) -> int:
     )
     console.print(f"summary: {path}")
     finish(console, out, make_report=launch.report)
+    stop.check()  # a signal after the last iteration: the run is complete, and stopped
     return EXIT_OK
 
 
@@ -502,6 +520,8 @@ def _session_state(fleet: Fleet) -> dict[str, Any]:
         "messages_rejected_by_reason": dict(fleet.rejections.by_reason),
         "fleet_rejected_by_reason": {str(q): dict(c) for q, c in fleet.rejected_by.items()},
         "restarts": restart_summary(fleet),
+        # q → commands an iteration was closed without (JSON keys: strings)
+        "commands_missing": {str(q): n for q, n in fleet.commands_missing.items()},
     }
 
 

@@ -2,8 +2,9 @@
 
 Everything the summary says is in the store: the iterations (Φ, solve times, every
 counter) and, per session (the launch, then each resume), what its orchestrator saw
-besides — agent restarts, its own rejected messages, the lockstep sample times, its
-run id, endpoint, start-up and wall time — committed with each iteration it stored
+besides — agent restarts, its own rejected messages, the commands it closed an
+iteration without, the lockstep sample times, its run id, endpoint, start-up and wall
+time — committed with each iteration it stored
 (`IterationStore.session_state`). So the summary of a run that was killed and resumed
 says what an uninterrupted run's says (restarts of iterations finished before the kill
 included), and a summary lost to a full disk is rebuilt by `resume`, the same.
@@ -88,6 +89,10 @@ def launch_summary(store: IterationStore, *, converged: bool) -> dict[str, Any]:
             if r.get("q") == it.q and 1 <= r.get("robot", 0) <= len(counts):
                 counts[r["robot"] - 1] += 1
         entry["restarts"] = counts
+        # Commands the orchestrator closed the iteration without, at its deadline.
+        entry["commands_missing"] = int(
+            sum(s.get("commands_missing", {}).get(str(it.q), 0) for s in sessions)
+        )
     return summary
 
 
