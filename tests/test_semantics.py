@@ -103,6 +103,23 @@ def test_a_plan_ahead_of_the_agents_clock_or_out_of_reach_is_range(agent: Agent)
     assert agent.rejections.total == 3 and agent.plan_seen[j] == (0, 1)
 
 
+def test_a_plan_of_the_next_iteration_made_at_its_first_sample_is_kept(agent: Agent) -> None:
+    """Under load a neighbour's plan of (q + 1, 0) can arrive before the start of q + 1 (the
+    orchestrator and the neighbour are two senders): it is kept for that iteration, and
+    one of (q + 1, 1), which needs this agent's own command of (q + 1, 0), is range."""
+    j = agent.sources[0]
+    key = agent.keys.plan(j)
+    sender = agent.dealer.auth(wire.agent_name(j))  # type: ignore[attr-defined]
+    early = wire.encode_plan(j, 1, 0, _reachable(j, 0), np.zeros(3), auth=sender)
+    agent.handle(("plan", j, key, early))
+    assert agent.rejections.total == 0 and (1, 0) in agent.buffer[j]
+    later = wire.encode_plan(j, 1, 1, _reachable(j, 1), np.zeros(3), auth=sender)
+    agent.handle(("plan", j, key, later))
+    assert agent.rejections.by_reason == {wire.RANGE: 1}
+    agent._begin(IterationSpec(1, INITIAL, "dmpc", {"input_weight": 0.05}))
+    assert (1, 0) in agent.buffer[j]  # the start keeps what came early for its iteration
+
+
 def test_a_second_different_message_of_the_same_sample_is_a_conflict(agent: Agent) -> None:
     j = agent.sources[0]
     key, state_key = agent.keys.plan(j), agent.keys.state(0)
