@@ -218,7 +218,9 @@ def test_a_second_launch_is_refused_while_the_first_runs_and_its_record_stays_it
     tmp_path: Path,
 ) -> None:
     out = tmp_path / "run"
-    first = launch_argv(out, *SHORT, "--samples", "40", *PATIENT, run_id="first")
+    # Paced at Δt of wall-clock time (3 iterations × 40 samples × 0.1 s = 12 s): a lockstep
+    # run of this size now ends before a second interpreter has started.
+    first = launch_argv(out, *SHORT, "--samples", "40", "--realtime", *PATIENT, run_id="first")
     with running_logged(first, tmp_path / "first.stderr") as proc:
         line_starting(proc, "router:")  # q = 0 is not stored yet
         second = run(launch_argv(out, *SHORT, "--loss", "0.3", run_id="second"))

@@ -15,6 +15,7 @@ from benchmarks.fleet import SEGMENTS, breakdown
 from fleetlink.session import free_endpoint
 from fleetlink.zygote import ZygoteClient
 from ildmpc import wire
+from ildmpc.scenario import load_scenario
 
 TIMEOUT = 120.0  # seconds: bounds a broken test; never asserted
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
@@ -29,19 +30,27 @@ def zygote():
         client.close(timeout=TIMEOUT)
 
 
+def _agent_secret() -> bytes:
+    """Agent 1's own credentials, as the orchestrator deals them (a bare run key is refused)."""
+    scenario = load_scenario("lane-change")
+    receivers = [wire.plan_receivers(scenario, j) for j in range(scenario.n)]
+    dealer = wire.Dealer(wire.new_key(), "z", scenario.n, receivers.__getitem__)
+    return wire.format_credentials(dealer.credentials(wire.agent_name(0)))
+
+
 def _agent_argv(*extra: str) -> list[str]:
     return ["--robot", "1", "--scenario", "lane-change", "--run-id", "z", *extra]
 
 
 def test_a_forked_child_runs_main_and_reports_its_status(zygote: ZygoteClient) -> None:
-    key = wire.format_key(wire.new_key())
+    key = _agent_secret()
     child = zygote.start("agents.agent", "agent 1", _agent_argv("--no-such-flag"), key)
     assert child.wait(timeout=TIMEOUT) == 2  # argparse's bad flag: exit status 2
     assert child.poll() == 2
 
 
 def test_a_forked_child_is_named_and_can_be_killed(zygote: ZygoteClient) -> None:
-    key = wire.format_key(wire.new_key())
+    key = _agent_secret()
     # No router there: the agent retries for its join timeout, long enough to look at it.
     argv = _agent_argv("--connect", free_endpoint(), "--join-timeout", "100")
     child = zygote.start("agents.agent", "agent 1", argv, key)
