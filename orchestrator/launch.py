@@ -443,10 +443,16 @@ def _run_in(launch: LaunchConfig) -> int:
         if radio is not None and config.radio is not None:  # what the plant's radio reads
             write_json(config.radio, {"radio": radio.as_dict()})
             written.append(config.radio)
+        try:
+            bridge = bridge_from_args(
+                launch.bridge, scenario, run_id=config.run_id, out=out, authoritative=True
+            )
+        except BadInput:  # a --foxglove port it cannot listen on: as a busy --listen
+            if new_store:
+                store.close()
+                _remove(written)
+            raise
         fleet = Fleet(config, store)
-        bridge = bridge_from_args(
-            launch.bridge, scenario, run_id=config.run_id, out=out, authoritative=True
-        )
         started = time.perf_counter()
         store.begin_session("resume" if resuming else "launch", run_id=config.run_id)
         store.session_state = lambda: {

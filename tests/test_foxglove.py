@@ -443,6 +443,8 @@ def test_a_taken_foxglove_port_is_bad_input(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     assert f"--foxglove: cannot listen on 127.0.0.1:{port}" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    # Nothing ran, so nothing of a run is left: only the directory's lock file.
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["run.lock"]
 
 
 # --------------------------------------------------------------------------- the bridge alone
