@@ -265,11 +265,12 @@ class Agent:
         """Rejected(range) for a plan made ahead of this agent's clock — every state up to
         the sample before it (with the relay: every tick up to it) reaches us first — or
         one its robot cannot follow from ρ(0) with |U| ≤ u_max (docs/protocol.md §5)."""
-        if msg.q > self.q + 1:
+        if self.q >= 0 and msg.q > self.q + 1:  # before its first start (a resumed run,
+            # a replacement agent) an agent does not know the run's iteration yet
             raise Rejected(RANGE, f"plan {msg.order} ahead of iteration {self.q}")
-        # The same rule for the next iteration, whose clock is -1 until its first state:
-        # a neighbour's plan made at its sample 0 may arrive before the start of that
-        # iteration reaches us (start and plan come from two senders), never a later one.
+        # The same rule for an iteration not started here yet, whose clock is -1 until its
+        # first state: a neighbour's plan made at its sample 0 may arrive before the start
+        # reaches us (start and plan come from two senders), never a later one.
         seen = self.tick_seen if self.relay else self.state_seen
         clock = seen[1] if seen is not None and seen[0] == msg.q else -1
         if not msg.initial and msg.k > clock + 1:

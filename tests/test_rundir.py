@@ -305,7 +305,10 @@ def test_a_resumed_run_summarises_as_an_uninterrupted_one_and_a_lost_summary_is_
 
 def test_restarts_of_finished_iterations_survive_a_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    argv = launch_argv(out, *SHORT, "--kill", "2@0:5", "--plan-timeout", "0.5")
+    # Paced in real time (2 s an iteration, the resume too: it replays the options), so that
+    # iteration 2 is still to run when the orchestrator is killed and while the second
+    # resume tries its luck.
+    argv = launch_argv(out, *SHORT, "--realtime", "--kill", "2@0:5", "--plan-timeout", "0.5")
     with running_logged(argv, tmp_path / "launch.stderr") as proc:
         kill_after(proc, "  iteration 1")
     # Two resumes at once (case 1): the second is refused, naming the first, which runs on.

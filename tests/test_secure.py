@@ -401,7 +401,10 @@ def test_the_access_control_lets_each_user_do_only_its_own_part(tmp_path: Path) 
 def test_launch_secure_runs_locked_down_and_robot_2_cannot_speak_for_robot_3(
     tmp_path: Path,
 ) -> None:
-    samples, iterations = 30, 1
+    # The whole lane change (3 iterations of 200 samples): the run must outlast the attack,
+    # which comes after three TLS sessions are opened; 30 samples ended before it on a
+    # loaded machine, and the orchestrator counted nothing.
+    samples, iterations = 200, 1
     out = tmp_path / "run"
     argv = launch_argv(
         out, "--samples", str(samples), "--iterations", str(iterations), "--secure", *PATIENT

@@ -5,6 +5,7 @@ a second, different state or plan of the same (q, k) is `conflict`, the same one
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -48,6 +49,19 @@ def test_every_plan_of_a_real_run_is_within_reach_and_a_moved_one_is_not() -> No
 def agent() -> Iterator[Agent]:
     """Agent 1 of lane-change (it takes robots 2's and 5's plans), iteration 0 started,
     with its own credentials as the process's."""
+    with _agent(begin=True) as a:
+        yield a
+
+
+@pytest.fixture
+def fresh_agent() -> Iterator[Agent]:
+    """The same agent before any start: a resumed run's or a replacement's."""
+    with _agent(begin=False) as a:
+        yield a
+
+
+@contextlib.contextmanager
+def _agent(begin: bool) -> Iterator[Agent]:
     dealer = wire.Dealer(bytes(range(32)), RUN, SCENARIO.n, _receivers())
     wire.use_key(dealer.credentials("agent/1"), RUN)
     conf = zenoh.Config()
@@ -61,7 +75,8 @@ def agent() -> Iterator[Agent]:
     try:
         with zenoh.open(conf) as session:
             a = Agent(SCENARIO, 0, wire.Keys(RUN), session, plan_timeout=1.0, memory_timeout=1.0)
-            a._begin(IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5}))
+            if begin:
+                a._begin(IterationSpec(0, INITIAL, "dmpc", {"input_weight": 0.5}))
             a.dealer = dealer  # type: ignore[attr-defined]
             yield a
     finally:
@@ -118,6 +133,21 @@ def test_a_plan_of_the_next_iteration_made_at_its_first_sample_is_kept(agent: Ag
     assert agent.rejections.by_reason == {wire.RANGE: 1}
     agent._begin(IterationSpec(1, INITIAL, "dmpc", {"input_weight": 0.05}))
     assert (1, 0) in agent.buffer[j]  # the start keeps what came early for its iteration
+
+
+def test_before_its_first_start_an_agent_keeps_a_plan_of_any_iteration_made_at_sample_0(
+    fresh_agent: Agent,
+) -> None:
+    """A resumed run starts at its next unfinished iteration: a neighbour's plan of (3, 0)
+    may reach an agent that has not seen the start of 3 (nor of anything) yet."""
+    agent = fresh_agent
+    j = agent.sources[0]
+    sender = agent.dealer.auth(wire.agent_name(j))  # type: ignore[attr-defined]
+    for k, kept in ((0, True), (1, False)):
+        plan = wire.encode_plan(j, 3, k, _reachable(j, k), np.zeros(3), auth=sender)
+        agent.handle(("plan", j, agent.keys.plan(j), plan))
+        assert ((3, k) in agent.buffer[j]) is kept
+    assert agent.rejections.by_reason == {wire.RANGE: 1}
 
 
 def test_a_second_different_message_of_the_same_sample_is_a_conflict(agent: Agent) -> None:
