@@ -253,6 +253,12 @@ class Agent:
             if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
                 if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
                     raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
+                if newer(*order, self.plan_seen[j]):
+                    # Late, not stale: an authentic plan newer than any of j's we have, of
+                    # an iteration this agent has left (a neighbour's last plans can trail
+                    # the next start on a loaded machine). Of no use, and nothing wrong:
+                    # counting it made rejection counts depend on the machine's load.
+                    return
                 raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
             self._check_plan(msg)
         except Rejected as exc:

@@ -38,6 +38,7 @@ from netutil import (
 TIMEOUT = 240  # seconds: bounds a broken run; never asserted
 SHORT = ["--samples", "20", "--iterations", "1", "--robots", "3"]  # 2 initial runs + 1
 PATIENT = ["--plan-timeout", "30", "--cmd-timeout", "30", "--stall-timeout", "60"]
+CHILD_LOG = ("agent: ", "plant: ")  # fleetlink.session.configure_child_logging's prefixes
 # What differs between two runs of one schedule however they went: timings, the router.
 TIMING = {
     "wall_s",
@@ -470,7 +471,12 @@ def test_read_only_and_full_disks_are_one_line_and_lose_nothing(tmp_path: Path) 
             assert group_members(proc.pid) == []
         stderr = (tmp_path / "full").read_text()
         assert proc.returncode == 2, stderr
-        assert stderr.count("\n") == 1 and "full" in stderr and "Traceback" not in stderr
+        assert "Traceback" not in stderr
+        # The run was under way when the disk filled: its children's own log lines (an
+        # agent's rejected late plan on a loaded machine, say) share the stream; the
+        # orchestrator's verdict is one line.
+        own = [line for line in stderr.splitlines() if not line.startswith(CHILD_LOG)]
+        assert len(own) == 1 and "full" in own[0], stderr
         assert not (out / "summary.json").exists()
         stored = stored_rows(out / "memory.sqlite")["iterations"]
 

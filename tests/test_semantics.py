@@ -150,6 +150,24 @@ def test_before_its_first_start_an_agent_keeps_a_plan_of_any_iteration_made_at_s
     assert agent.rejections.by_reason == {wire.RANGE: 1}
 
 
+def test_a_late_plan_of_an_iteration_left_is_dropped_uncounted_and_a_replay_is_stale(
+    agent: Agent,
+) -> None:
+    """A neighbour's last plan of iteration 0 that trails the start of iteration 1: nothing
+    to use and nothing wrong, so not a rejection (its count would follow the machine's load);
+    one older than what the agent has of that robot stays `stale`."""
+    j = agent.sources[0]
+    key = agent.keys.plan(j)
+    sender = agent.dealer.auth(wire.agent_name(j))  # type: ignore[attr-defined]
+    agent.handle(("plan", j, key, _plan(agent, j, 0, _reachable(j, 0))))
+    agent._begin(IterationSpec(1, INITIAL, "dmpc", {"input_weight": 0.05}))
+    late = wire.encode_plan(j, 0, 1, _reachable(j, 1), np.zeros(3), auth=sender)
+    agent.handle(("plan", j, key, late))
+    assert agent.rejections.total == 0 and (0, 1) not in agent.buffer[j]
+    agent.handle(("plan", j, key, _plan(agent, j, 0, _reachable(j, 0))))  # seen before
+    assert agent.rejections.by_reason == {wire.STALE: 1}
+
+
 def test_a_second_different_message_of_the_same_sample_is_a_conflict(agent: Agent) -> None:
     j = agent.sources[0]
     key, state_key = agent.keys.plan(j), agent.keys.state(0)
