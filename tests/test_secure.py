@@ -245,7 +245,10 @@ class Rogue:
 
 
 def test_a_rogue_on_an_open_router_changes_nothing(tmp_path: Path) -> None:
-    samples, iterations, run_id = 30, 1, "rogue"
+    # 120 samples an iteration: the attack, sent at k = 3, must land while the iteration
+    # runs (30 samples ended first beside two CPU hogs, and the receivers counted 104, not
+    # the 300 their checks had to make).
+    samples, iterations, run_id = 120, 1, "rogue"
     endpoint = free_endpoint()
     out = tmp_path / "run"
     argv = launch_argv(
