@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 import zenoh
 
@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 LOOPBACK = "127.0.0.1"
+_Parsed = TypeVar("_Parsed")  # what a key file holds: a master key or credentials
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -111,8 +112,13 @@ def _read_private(path: Path) -> bytes:
 
 def read_key_file(path: Path) -> bytes:
     """The master key in a key file (the orchestrator's), which only its owner may read."""
+    return _parse_key_file(path, wire.parse_key)
+
+
+def _parse_key_file(path: Path, parse: Callable[[bytes], _Parsed]) -> _Parsed:
+    """`parse` of a `--key-file` only its owner may read; any problem as one RunKeyError."""
     try:
-        return wire.parse_key(_read_private(path))
+        return parse(_read_private(path))
     except OSError as exc:
         raise RunKeyError(f"--key-file: {path}: {exc.strerror}") from None
     except ValueError as exc:
@@ -140,14 +146,7 @@ def read_run_key(args: argparse.Namespace) -> wire.Credentials | None:
             raise RunKeyError(f"--key-fd: {fd}: {exc}") from None
     if args.key_file is None:
         return None
-    try:
-        return wire.parse_credentials(_read_private(args.key_file))
-    except OSError as exc:
-        raise RunKeyError(f"--key-file: {args.key_file}: {exc.strerror}") from None
-    except ValueError as exc:
-        if isinstance(exc, RunKeyError):
-            raise
-        raise RunKeyError(f"--key-file: {args.key_file}: {exc}") from None
+    return _parse_key_file(args.key_file, wire.parse_credentials)
 
 
 def expect_identity(creds: wire.Credentials, identity: str) -> None:
