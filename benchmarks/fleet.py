@@ -3,7 +3,9 @@
 In one run, on this machine, with its load average before and after:
 
 1. **the floor**: a 200-byte round trip Python client → router → client → router → client
-   (benchmarks/floor.py), p50/p99;
+   (benchmarks/floor.py), p50/p99, and against it the **null fleet** (benchmarks/pattern.py:
+   the same processes and messages per sample with no work, per variant of the message
+   pattern; `--pattern-count 0` skips it);
 2. **the breakdown** of a 5-robot lockstep sample (`launch --robots 5 --iterations 2`,
    lane change, ILDMPC) from the opt-in timestamps of fleetlink/trace.py (`ILDMPC_TRACE`):
    per sample k, the path that decided it — the plant's states out, the state of the robot
@@ -16,7 +18,8 @@ In one run, on this machine, with its load average before and after:
 3. **launch vs simulate** at defaults (`--robots 5`, the scenario's 10 learning iterations
    after its initial runs), untraced: both `wall_s`, their ratio, the lockstep sample
    p50/p99 (summary.json: first state of k → every state of k+1 at the orchestrator) and
-   its ratio to the floor, and Φ per iteration against simulate (0: bit for bit);
+   its ratio to the floor, Φ per iteration against simulate (0: bit for bit), and the CPU
+   per sample of each process and of the orchestrator's threads (`CpuWatch`);
 4. **start-up** to the first sample (`first_sample_s`: `Fleet.run()` called → the first
    state of sample 0 at the orchestrator) for 5 and more robots (`--robots-list`), the cost
    per further robot, and each run's per-robot sample cost (sample p50 / N).
@@ -32,18 +35,22 @@ import argparse
 import json
 import os
 import platform
+import sqlite3
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import defaultdict
+from contextlib import closing
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks import floor
+from benchmarks import floor, pattern
+from fleetlink.options import ScenarioChoice
 from fleetlink.trace import ENV, read_traces
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,11 +152,142 @@ def traced_run(tree: Path, tmp: Path, name: str, n: int, extra: list[str]) -> di
     return result
 
 
+_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_of(pid: int) -> tuple[str, float, dict[str, float]] | None:
+    """(name, CPU s, CPU s per thread name with its digits stripped) of a live process."""
+    try:
+        name = Path(f"/proc/{pid}/comm").read_text().strip()
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:  # it has just exited
+        return None
+    threads: dict[str, float] = defaultdict(float)
+    for tid in tids:
+        try:
+            t = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+            kind = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip().rstrip("0123456789-")
+        except OSError:  # a thread that has just ended
+            continue
+        # Python threads are all named after the process: the main one is the pid's.
+        if kind == "python":
+            kind = "other Python threads"  # the drains, the children's watchers
+        threads["main thread" if int(tid) == pid else kind] += (int(t[11]) + int(t[12])) / _TCK
+    return name, (int(fields[11]) + int(fields[12])) / _TCK, dict(threads)
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = defaultdict(list)
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+            children[ppid].append(int(entry))
+    found, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo += children.get(pid, [])
+    return found
+
+
+class CpuWatch:
+    """CPU per sample of each process of a running launch, from /proc/<pid>/stat: between
+    the moment its first iteration is in the store and the moment its last one is (polled
+    every 50 ms, so the window's ends are known to ±50 ms of a run of ~10 s; the last
+    iteration stored while every process is alive ends it). The launching
+    process is the orchestrator (with its threads: main, drains, Zenoh's); its forked
+    children name themselves in /proc/<pid>/comm ("plant", "agent 3"); the zygote is idle."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], store: Path, samples: int) -> None:
+        self.proc, self.store, self.samples = proc, store, samples
+        self.marks: list[tuple[int, dict[int, tuple[str, float, dict[str, float]]]]] = []
+        self.thread = threading.Thread(target=self._poll, daemon=True)
+        self.thread.start()
+
+    def _stored(self) -> int:
+        if not self.store.exists():
+            return 0
+        try:
+            with closing(sqlite3.connect(f"file:{self.store}?mode=ro", uri=True)) as db:
+                return int(db.execute("SELECT count(*) FROM iterations").fetchone()[0])
+        except sqlite3.Error:  # not created yet, or busy: the next poll
+            return 0
+
+    def _poll(self) -> None:
+        seen = 0
+        while self.proc.poll() is None:
+            stored = self._stored()
+            if stored > seen:
+                seen = stored
+                snap = {}
+                for pid in _descendants(self.proc.pid):
+                    if (cpu := _cpu_of(pid)) is not None:
+                        snap[pid] = cpu
+                self.marks.append((stored, snap))
+            time.sleep(0.05)
+
+    def result(self) -> dict[str, Any]:
+        self.thread.join()
+        if len(self.marks) < 2:
+            return {"failed": "fewer than two iterations seen in the store"}
+        # The end: the last iteration stored while every process was still there (after
+        # the run's last one, the children are gone before the next poll).
+        (q0, a) = self.marks[0]
+        q1, b = next((q, m) for q, m in reversed(self.marks) if m.keys() >= a.keys())
+        if q1 == q0:
+            return {"failed": "the processes were gone after the first iteration"}
+        samples = (q1 - q0) * self.samples
+        per: dict[str, float] = defaultdict(float)
+        threads: dict[str, float] = defaultdict(float)
+        for pid, (name, cpu, by_thread) in b.items():
+            if pid not in a:
+                continue
+            role = "orchestrator" if pid == self.proc.pid else name
+            if role == "python":
+                role = "zygote"  # the children's parent, idle while they run
+            per[role] += (cpu - a[pid][1]) * 1e3 / samples
+            if pid == self.proc.pid:
+                for kind, t in by_thread.items():
+                    threads[kind] += (t - a[pid][2].get(kind, 0.0)) * 1e3 / samples
+        agents = sum(v for k, v in per.items() if k.startswith("agent"))
+        return {
+            "samples": samples,
+            "iterations": q1 - q0,
+            "ms_per_sample": dict(sorted(per.items())),
+            "agents_ms_per_sample": agents,
+            "total_ms_per_sample": sum(per.values()),
+            "orchestrator_threads_ms_per_sample": {
+                k: v for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
+            },
+        }
+
+
 def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
     net, sim = tmp / "launch", tmp / "simulate"
-    launch_process_s = orchestrator(
-        tree, "launch", "--robots", str(n), "--no-dashboard", "--out", str(net)
+    start = time.perf_counter()
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "orchestrator", "launch", "--robots", str(n)),
+            *("--no-dashboard", "--out", str(net)),
+        ],
+        cwd=tree,
+        stdout=subprocess.DEVNULL,
     )
+    samples = ScenarioChoice(robots=n).load().samples
+    watch = CpuWatch(proc, net / "memory.sqlite", samples)
+    try:
+        if proc.wait(timeout=1800) != 0:
+            raise subprocess.CalledProcessError(proc.returncode, proc.args)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    launch_process_s = time.perf_counter() - start
+    cpu = watch.result()
     simulate_process_s = orchestrator(tree, "simulate", "--robots", str(n), "--out", str(sim))
     a, b = summary(net), summary(sim)
     phi_a = [it["phi"] for it in a["iterations"]]
@@ -167,6 +305,7 @@ def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
         "sample_ms_p99": a["sample_ms_p99"],
         "iterations": len(phi_a),
         "phi_max_relative_difference": diff,
+        "cpu": cpu,
     }
 
 
@@ -210,6 +349,27 @@ def startup(tree: Path, tmp: Path, robots: list[int]) -> dict[str, Any]:
     return {"rows": rows}
 
 
+def cpu_lines(cpu: dict[str, Any] | None) -> list[str]:
+    if cpu is None:
+        return []
+    if "failed" in cpu:
+        return [f"CPU per sample: not measured ({cpu['failed']})", ""]
+    lines = [
+        f"CPU per sample of each process ({cpu['iterations']} iterations, {cpu['samples']} "
+        "samples, /proc/<pid>/stat): "
+        + ", ".join(f"{name} {ms:.3f} ms" for name, ms in cpu["ms_per_sample"].items())
+        + f"; agents together {cpu['agents_ms_per_sample']:.3f} ms, all "
+        f"**{cpu['total_ms_per_sample']:.3f} ms**. The orchestrator's threads: "
+        + ", ".join(
+            f"{kind or '(unnamed)'} {ms:.3f}"
+            for kind, ms in cpu["orchestrator_threads_ms_per_sample"].items()
+        )
+        + " ms.",
+        "",
+    ]
+    return lines
+
+
 def markdown(result: dict[str, Any]) -> str:
     f, lines = result["floor"], []
     lines += [
@@ -222,6 +382,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"p99 {f['p99_ms']:.3f} ms.",
         "",
     ]
+    if "pattern" in result:
+        lines += pattern.markdown(result["pattern"])
     for title, key in (("5 robots, lockstep", "lockstep"), ("5 robots, --relay", "relay")):
         b = result.get(key)
         if b is None:
@@ -256,6 +418,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"- Φ max relative difference to simulate: {d['phi_max_relative_difference']:.1e} "
         f"over {d['iterations']} iterations",
         "",
+        *cpu_lines(d.get("cpu")),
         "## Start-up to the first sample (DMPC, 30 samples, 1 iteration)",
         "",
         "| robots | first sample s | per further robot s | sample p50 ms | per robot ms "
@@ -280,6 +443,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tree", type=Path, default=ROOT, help="the checkout whose code runs")
     parser.add_argument("--robots-list", default="5,10,20", help="start-up runs (first: base)")
     parser.add_argument("--floor-count", type=int, default=2000)
+    parser.add_argument(
+        "--pattern-count", type=int, default=1000, help="null-fleet samples per variant (0: none)"
+    )
     parser.add_argument("--no-trace", action="store_true", help="a tree without fleetlink/trace")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "fleet_results")
     args = parser.parse_args(argv)
@@ -296,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     result["floor"] = floor.measure(args.floor_count)
     print(f"floor p50 {result['floor']['p50_ms']:.3f} ms p99 {result['floor']['p99_ms']:.3f} ms")
+    if args.pattern_count:
+        result["pattern"] = pattern.measure(args.pattern_count, floor_result=result["floor"])
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         if not args.no_trace:
