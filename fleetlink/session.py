@@ -8,6 +8,7 @@ Imports zenoh and the core only (no rich), so the agent and plant processes can 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import ctypes
 import logging
@@ -187,6 +188,18 @@ def zenoh_config(
 
 
 _WAKE = ("stop signal",)  # what a stop signal puts in every queue, to end its wait
+BATCH = "batch"  # the tag of a drain's event: several samples of one channel (EventQueue.drain)
+
+
+def unbatch(event: tuple[Any, ...], pending: collections.deque[tuple[Any, ...]]) -> tuple[Any, ...]:
+    """A drain's batch as the (tag, key, payload) events it holds: the first returned, the
+    rest appended to `pending` (to be taken before the queue's next event); any other event
+    as it is."""
+    if event[0] != BATCH:
+        return event
+    tag, items = event[1], event[2]
+    pending.extend((tag, key, payload) for key, payload in items[1:])
+    return (tag, *items[0])
 
 
 class EventQueue:
@@ -240,12 +253,27 @@ class EventQueue:
         """Feed the queue from a channel subscriber (`zenoh.handlers.FifoChannel`) on a
         thread of our own, so that Zenoh's receiving thread never waits for the GIL. In the
         router that matters: a Python callback there delays the routing of the message to
-        everyone else. The thread ends when the subscriber is undeclared."""
-        put = self._q.put
+        everyone else. Each wake takes every sample already waiting and puts them as one
+        event, (BATCH, tag, [(key, payload bytes), …]) in arrival order (`unbatch` turns it
+        back into (tag, key, payload) events): a sample's five states come in a burst, and
+        one wake of the main thread instead of five is most of what copying them costs. The
+        thread ends when the subscriber is undeclared."""
+        put, channel = self._q.put, subscriber.handler
 
         def run() -> None:
-            for sample in subscriber:
-                put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+            recv, try_recv = channel.recv, channel.try_recv
+            batch: list[tuple[str, bytes]] = []
+            try:
+                while True:
+                    sample = recv()
+                    batch = [(str(sample.key_expr), sample.payload.to_bytes())]
+                    while (sample := try_recv()) is not None:
+                        batch.append((str(sample.key_expr), sample.payload.to_bytes()))
+                    put((BATCH, tag, batch))
+                    batch = []
+            except zenoh.ZError:  # the channel is closed: the subscriber was undeclared
+                if batch:
+                    put((BATCH, tag, batch))
 
         thread = threading.Thread(target=run, name=f"drain {tag}", daemon=True)
         thread.start()

@@ -33,7 +33,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
@@ -48,6 +48,7 @@ from fleetlink.session import (
     Deadline,
     EventQueue,
     free_endpoint,
+    unbatch,
     zenoh_config,
 )
 from fleetlink.signals import stop
@@ -97,6 +98,8 @@ _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 # What the zygote imports once for every child, and the module whose main each runs.
 _ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
 _MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
+
+_MEMORY_REPLIES = 3  # per robot, the newest memory replies kept encoded
 
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
@@ -253,6 +256,7 @@ class _Collector:
         self.latest: list[tuple[int, bytes] | None] = [None] * n  # newest (k, state bytes)
         self.cmd_bytes: list[dict[int, bytes]] = [{} for _ in range(n)]  # accepted, by k
         self.complete = -1  # the newest sample with every robot's state
+        self.states_of = [0] * (t + 1)  # accepted states per sample (a list: no numpy per state)
 
     def commands_missing(self, never_sent: set[int]) -> int:
         """Commands not in yet. Every agent sends one per sample, so each is coming —
@@ -306,6 +310,8 @@ class Fleet:
         )
         self.auth = self.dealer.auth(ORCHESTRATOR)
         self.events = EventQueue()
+        self._pending: deque[tuple[Any, ...]] = deque()  # the rest of a drain's batch
+        self._memory_replies: OrderedDict[tuple[int, int], bytes] = OrderedDict()  # (i, q)
         self.rejections = Rejections("orchestrator", log)
         self.children: list[Child] = []  # the current process of each role
         self.retired: list[Child] = []  # processes replaced by a restart
@@ -547,7 +553,7 @@ class Fleet:
         total = len(self.children)
         while waiting := [c for c in self.children if c.state != UP]:
             self._on_up(total - len(waiting), total)
-            event = self.events.get(deadline.left())
+            event = self._next_event(deadline.left())
             if event is None:
                 names = ", ".join(c.name for c in waiting)
                 raise FleetFailure(
@@ -565,6 +571,15 @@ class Fleet:
             )
 
     # ------------------------------------------------------------------ events
+
+    def _next_event(self, timeout: float | None) -> tuple[Any, ...] | None:
+        """The next event, one state or command at a time (a drain's batch unpacked in
+        order), or None after `timeout` seconds; raises Terminated after a stop signal."""
+        if self._pending:
+            stop.check()
+            return self._pending.popleft()
+        event = self.events.get(timeout)
+        return None if event is None else unbatch(event, self._pending)
 
     def _current(self, token: str) -> Child | None:
         return next((c for c in self.children if c.token == token), None)
@@ -667,11 +682,19 @@ class Fleet:
             except Rejected as exc:
                 query.reply_err(str(exc).encode())
                 return
-            stored = self.store.stored_iteration(robot, q)
-            if stored is None:
-                query.reply_err(f"no finished iteration {q} for robot {robot + 1}".encode())
-            else:
-                query.reply(key, encode_memory(stored, robot=robot, auth=self.auth))
+            reply = self._memory_replies.get((robot, q))
+            if reply is None:
+                stored = self.store.stored_iteration(robot, q)
+                if stored is None:
+                    query.reply_err(f"no finished iteration {q} for robot {robot + 1}".encode())
+                    return
+                reply = encode_memory(stored, robot=robot, auth=self.auth)
+                # A finished iteration never changes, and robot j's newest one is asked for
+                # by j and by every robot that reads j's memory: encode it once.
+                self._memory_replies[(robot, q)] = reply
+                while len(self._memory_replies) > _MEMORY_REPLIES * self.n:
+                    self._memory_replies.popitem(last=False)
+            query.reply(key, reply)
         finally:
             query.drop()
 
@@ -726,8 +749,8 @@ class Fleet:
         n, samples, q = self.n, self.limits.samples, spec.q
         col = _Collector(n, samples)
         grace_s = max(cfg.cmd_grace, cfg.cmd_timeout)
-        states_at = np.zeros(samples + 1, dtype=int)  # states of sample k received so far
-        first_at = np.zeros(samples + 1)
+        states_at = col.states_of  # states of sample k received so far
+        first_at = [0.0] * (samples + 1)
         assert self._control is not None
         self._phase = f"iteration {q}"
         self._running, self._sample = (spec, col), None
@@ -744,7 +767,7 @@ class Fleet:
         try:
             while col.states_left or missing:
                 wait = stall.left() if grace is None else min(stall.left(), grace.left())
-                event = self.events.get(wait)
+                event = self._next_event(wait)
                 if event is None:
                     if grace is not None and grace.passed():
                         text = (
@@ -755,7 +778,7 @@ class Fleet:
                         self._on_event(text)
                         self.commands_missing[q] = missing
                         break
-                    k_done = int(np.argmin(states_at == n)) if (states_at < n).any() else samples
+                    k_done = next((k for k, got in enumerate(states_at) if got < n), samples)
                     raise FleetFailure(
                         f"iteration {q}: no progress for {cfg.stall_timeout:g} s at sample "
                         f"{k_done}{_stalled_on(col, k_done)}"
@@ -765,7 +788,6 @@ class Fleet:
                     k = self._on_state(col, q, event[1], event[2])
                     if k is not None:
                         stall = Deadline(cfg.stall_timeout)
-                        states_at[k] += 1
                         if states_at[k] == 1:
                             first_at[k] = time.perf_counter()
                             if self.first_sample_s is None:
@@ -821,9 +843,9 @@ class Fleet:
             return None
         k = msg.k
         col.got_state[i, k] = True
-        while (
-            col.complete + 1 < col.got_state.shape[1] and col.got_state[:, col.complete + 1].all()
-        ):
+        col.states_of[k] += 1
+        last, n = len(col.states_of) - 1, col.n
+        while col.complete < last and col.states_of[col.complete + 1] == n:
             col.complete += 1
         col.states_left -= 1
         col.x[i, k] = msg.x
@@ -832,8 +854,10 @@ class Fleet:
             col.u[i, k - 1] = msg.u
             col.held[i, k - 1] = msg.held
         col.rejected[i] += msg.rejected
-        col.rejected_by.update(msg.rejected_by)
-        col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
+        if msg.rejected_by:  # mostly empty: skip Counter.update's own cost
+            col.rejected_by.update(msg.rejected_by)
+        if msg.radio:
+            col.radio[i].update({name: v for name, v in msg.radio.items() if name in COUNTERS})
         latest = col.latest[i]
         if latest is None or k > latest[0]:
             col.latest[i] = (k, payload)
@@ -860,7 +884,8 @@ class Fleet:
         col.stale[i] += msg.stale
         col.predicted[i] += msg.predicted
         col.rejected[i] += msg.rejected
-        col.rejected_by.update(msg.rejected_by)
+        if msg.rejected_by:
+            col.rejected_by.update(msg.rejected_by)
 
     # ------------------------------------------------------------------ the end
 
@@ -871,7 +896,7 @@ class Fleet:
         self._control.put(encode_control(0, STOP, reason="run finished", auth=self.auth))
         deadline = Deadline(10.0)
         while any(c.returncode is None and c.proc is not None for c in self.children):
-            event = self.events.get(deadline.left())
+            event = self._next_event(deadline.left())
             if event is None:
                 log.warning("children still running 10 s after stop; terminating them")
                 return
