@@ -33,17 +33,20 @@ import os
 import queue
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import zenoh
 
 from benchmarks import floor
 from fleetlink.options import ScenarioChoice
-from fleetlink.session import EventQueue, free_endpoint, zenoh_config
+from fleetlink.session import EventQueue, free_endpoint, unbatch, zenoh_config
 from ildmpc import wire
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +66,9 @@ class Variant:
     cmd_plan_one: bool = False  # an agent's command and plan as one message
     plant_in_router: bool = False  # the plant runs in the router's process
     p2p: bool = False  # every process a Zenoh peer, linked directly: no router hop
+    drain_each: bool = False  # copies drained one sample per wake (the drain before batches)
+    copies_via_plant: bool = False  # the plant sends the router one message per sample with
+    # the commands it received and its states: the copies without a delivery per message
 
     @property
     def processes(self) -> int:
@@ -70,7 +76,13 @@ class Variant:
 
 
 VARIANTS = (
-    Variant("a", "as the fleet today (orchestrator copies of states and commands)", copies=True),
+    Variant(
+        "a0",
+        "as the fleet before this change (orchestrator copies, drained one per wake)",
+        copies=True,
+        drain_each=True,
+    ),
+    Variant("a", "as the fleet now (orchestrator copies, drained in batches)", copies=True),
     Variant("b", "without the orchestrator's copies"),
     Variant("c", "(b), plans only to the robots DMPC needs (N_i, not S_i)", dmpc_graph=True),
     Variant("d1", "(b), one message with all 5 states", states_one=True),
@@ -83,6 +95,12 @@ VARIANTS = (
         states_one=True,
         cmd_plan_one=True,
         plant_in_router=True,
+    ),
+    Variant(
+        "e",
+        "(b), and the plant sends the orchestrator one message per sample with its states "
+        "and the commands it received",
+        copies_via_plant=True,
     ),
 )
 
@@ -157,6 +175,10 @@ class Net:
         return f"{self.prefix}/states"
 
     @property
+    def copies(self) -> str:
+        return f"{self.prefix}/copies"
+
+    @property
     def stop(self) -> str:
         return f"{self.prefix}/stop"
 
@@ -213,6 +235,13 @@ def _run_plant(
         ]
         size = shape.state_bytes
     stopper = session.declare_publisher(net.stop, congestion_control=_BLOCK)
+    copies = (
+        session.declare_publisher(net.copies, congestion_control=_BLOCK)
+        if v.copies_via_plant
+        else None
+    )
+    cmd_key, state_keys = net.cmd(0), [net.state(i) for i in range(n)]
+    received: list[list[Any]] = []
     net.await_everyone(session, me, _names(v, n))
     periods: list[float] = []
     last = 0
@@ -226,8 +255,9 @@ def _run_plant(
         payload = _message(k, size)
         for pub in pubs:
             pub.put(payload)
-        for _ in range(n):
-            inbox()
+        if copies is not None and k > 0:  # off the path: the states of k are out
+            copies.put(msgpack.packb([*received, *([key, payload] for key in state_keys)]))
+        received = [[cmd_key, inbox()] for _ in range(n)]
     print("done", flush=True)
     print(json.dumps(periods), flush=True)
     stopper.put(b"stop")
@@ -236,17 +266,28 @@ def _run_plant(
 def router(args: argparse.Namespace) -> int:
     v, shape = _variant(args.variant), Shape(**json.loads(args.shape))
     net = Net(args.prefix, v, args.endpoints.split(","))
-    events = EventQueue()
+    events, pending = EventQueue(), deque()
+
+    def next_event() -> tuple[Any, ...] | None:
+        """As the orchestrator's: a drain's batch one sample at a time."""
+        if pending:
+            return pending.popleft()
+        event = events.get(WAIT_TIMEOUT_S if v.plant_in_router else 60.0)
+        return None if event is None else unbatch(event, pending)
+
     with zenoh.open(net.config(0)) as session:
         subs = []
-        if v.copies:  # as orchestrator/fleet.py: channels, drained by threads into the queue
-            for tag, key in (
-                ("state", f"{net.prefix}/robot/*/state"),
-                ("cmd", f"{net.prefix}/robot/*/cmd"),
-            ):
-                sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1 << 16))
-                subs.append(sub)
-                events.drain(tag, sub)
+        copies = (
+            (("state", f"{net.prefix}/robot/*/state"), ("cmd", f"{net.prefix}/robot/*/cmd"))
+            if v.copies
+            else (("copies", net.copies),)
+            if v.copies_via_plant
+            else ()
+        )
+        for tag, key in copies:  # as orchestrator/fleet.py: channels drained by threads
+            sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1 << 16))
+            subs.append(sub)
+            (_drain_each if v.drain_each else EventQueue.drain)(events, tag, sub)
         subs.append(session.declare_subscriber(net.stop, events.sample_handler("stop")))
         print("ready", flush=True)
         if v.plant_in_router:
@@ -258,7 +299,7 @@ def router(args: argparse.Namespace) -> int:
             events.drain("cmd", cmds)
 
             def inbox() -> None:
-                while (event := events.get(WAIT_TIMEOUT_S)) is not None and event[0] != "cmd":
+                while (event := next_event()) is not None and event[0] != "cmd":
                     pass
                 if event is None:
                     raise SystemExit("plant in the router: no command")
@@ -267,8 +308,11 @@ def router(args: argparse.Namespace) -> int:
         else:
             net.await_everyone(session, "router", _names(v, len(shape.sources)))
             taken = 0
-            while (event := events.get(60.0)) is not None and event[0] != "stop":
+            while (event := next_event()) is not None and event[0] != "stop":
                 taken += 1  # the orchestrator's main thread takes every event
+                if event[0] == "copies":  # and would handle each state and command in it
+                    for key, payload in msgpack.unpackb(event[2]):
+                        taken += key is not None and payload is not None
         for sub in subs:
             sub.undeclare()
     return 0
@@ -338,6 +382,18 @@ def agent(args: argparse.Namespace) -> int:
         for sub in subs:
             sub.undeclare()
     return 0
+
+
+def _drain_each(events: EventQueue, tag: str, subscriber: zenoh.Subscriber) -> threading.Thread:
+    """The orchestrator's drain before batches: one event, and one wake, per sample."""
+
+    def run() -> None:
+        for sample in subscriber:
+            events.put(tag, str(sample.key_expr), sample.payload.to_bytes())
+
+    thread = threading.Thread(target=run, name=f"drain {tag}", daemon=True)
+    thread.start()
+    return thread
 
 
 def _variant(name: str) -> Variant:
