@@ -266,19 +266,18 @@ class CpuWatch:
         }
 
 
-def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
-    net, sim = tmp / "launch", tmp / "simulate"
+def watched_launch(tree: Path, out: Path, n: int, *extra: str) -> tuple[float, dict[str, Any]]:
+    """`launch --robots n` of `tree` into `out`, watched: (its process wall time, CpuWatch's)."""
     start = time.perf_counter()
     proc = subprocess.Popen(
         [
             *(sys.executable, "-m", "orchestrator", "launch", "--robots", str(n)),
-            *("--no-dashboard", "--out", str(net)),
+            *("--no-dashboard", "--out", str(out), *extra),
         ],
         cwd=tree,
         stdout=subprocess.DEVNULL,
     )
-    samples = ScenarioChoice(robots=n).load().samples
-    watch = CpuWatch(proc, net / "memory.sqlite", samples)
+    watch = CpuWatch(proc, out / "memory.sqlite", ScenarioChoice(robots=n).load().samples)
     try:
         if proc.wait(timeout=1800) != 0:
             raise subprocess.CalledProcessError(proc.returncode, proc.args)
@@ -286,8 +285,84 @@ def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    launch_process_s = time.perf_counter() - start
-    cpu = watch.result()
+    return time.perf_counter() - start, watch.result()
+
+
+def side_by_side(trees: list[Path], rounds: int, iterations: int, tmp: Path) -> dict[str, Any]:
+    """The same launch of each tree in turn, `rounds` times (the load drifts): per tree the
+    sample p50/p99 of each run, CPU per sample per process and of the orchestrator's
+    threads (means over its runs), and Φ of each run against the first tree's first run."""
+    runs: dict[str, list[dict[str, Any]]] = {str(t): [] for t in trees}
+    reference: list[float] | None = None
+    for r in range(rounds):
+        for t in trees:
+            out = tmp / f"side-{r}-{len(runs[str(t)])}-{t.name}"
+            _, cpu = watched_launch(t, out, 5, "--iterations", str(iterations))
+            s = summary(out)
+            phi = [it["phi"] for it in s["iterations"]]
+            reference = phi if reference is None else reference
+            runs[str(t)].append(
+                {
+                    "sample_ms_p50": s["sample_ms_p50"],
+                    "sample_ms_p99": s["sample_ms_p99"],
+                    "phi_equal_to_first_run": phi == reference,
+                    "cpu": cpu,
+                    "load": os.getloadavg()[0],
+                }
+            )
+    result: dict[str, Any] = {"rounds": rounds, "iterations": iterations, "trees": {}}
+    for t, rs in runs.items():
+        ok = [r["cpu"] for r in rs if "failed" not in r["cpu"]]
+        mean: dict[str, float] = defaultdict(float)
+        threads: dict[str, float] = defaultdict(float)
+        for c in ok:
+            for name, ms in c["ms_per_sample"].items():
+                mean[name] += ms / len(ok)
+            for name, ms in c["orchestrator_threads_ms_per_sample"].items():
+                threads[name] += ms / len(ok)
+        result["trees"][t] = {
+            "runs": rs,
+            "ms_per_sample": dict(mean),
+            "orchestrator_threads_ms_per_sample": dict(threads),
+            "total_ms_per_sample": float(np.mean([c["total_ms_per_sample"] for c in ok])),
+            "sample_ms_p50": [r["sample_ms_p50"] for r in rs],
+            "sample_ms_p99": [r["sample_ms_p99"] for r in rs],
+            "phi_equal": all(r["phi_equal_to_first_run"] for r in rs),
+        }
+    return result
+
+
+def side_by_side_markdown(result: dict[str, Any]) -> str:
+    lines = [
+        f"# benchmarks/fleet --side-by-side: {result['when']} ({result['rounds']} rounds of "
+        f"`launch --robots 5 --iterations {result['iterations']}`, trees in turn)",
+        "",
+        f"Load average before {result['load_before']}, after {result['load_after']}.",
+        "",
+        "| tree | sample p50 ms per run | p99 ms per run | orchestrator ms/sample (threads) "
+        "| plant | agents | all | Φ = first run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for t, r in result["trees"].items():
+        m = r["ms_per_sample"]
+        agents = sum(v for k, v in m.items() if k.startswith("agent"))
+        threads = ", ".join(
+            f"{k} {v:.2f}"
+            for k, v in sorted(r["orchestrator_threads_ms_per_sample"].items(), key=lambda x: -x[1])
+        )
+        lines.append(
+            f"| `{t}` | {', '.join(f'{x:.2f}' for x in r['sample_ms_p50'])} | "
+            f"{', '.join(f'{x:.1f}' for x in r['sample_ms_p99'])} | "
+            f"**{m.get('orchestrator', float('nan')):.3f}** ({threads}) | "
+            f"{m.get('plant', float('nan')):.3f} | {agents:.3f} | "
+            f"{r['total_ms_per_sample']:.3f} | {r['phi_equal']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def launch_vs_simulate(tree: Path, tmp: Path, n: int) -> dict[str, Any]:
+    net, sim = tmp / "launch", tmp / "simulate"
+    launch_process_s, cpu = watched_launch(tree, net, n)
     simulate_process_s = orchestrator(tree, "simulate", "--robots", str(n), "--out", str(sim))
     a, b = summary(net), summary(sim)
     phi_a = [it["phi"] for it in a["iterations"]]
@@ -448,7 +523,29 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--no-trace", action="store_true", help="a tree without fleetlink/trace")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "fleet_results")
+    parser.add_argument(
+        "--side-by-side",
+        type=Path,
+        metavar="OLD",
+        help="only compare launches of OLD and --tree, in turn (fleet_side_by_side.*)",
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="--side-by-side rounds")
+    parser.add_argument("--iterations", type=int, default=6, help="--side-by-side launches'")
     args = parser.parse_args(argv)
+    if args.side_by_side is not None:
+        load_before = [round(x, 2) for x in os.getloadavg()]
+        with tempfile.TemporaryDirectory() as tmp_name:
+            trees = [args.side_by_side.resolve(), args.tree.resolve()]
+            result = side_by_side(trees, args.rounds, args.iterations, Path(tmp_name))
+        result["when"] = datetime.now(UTC).isoformat(timespec="seconds")
+        result["load_before"] = load_before
+        result["load_after"] = [round(x, 2) for x in os.getloadavg()]
+        out = ROOT / "benchmarks" / "fleet_side_by_side"
+        out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+        text = side_by_side_markdown(result)
+        out.with_suffix(".md").write_text(text)
+        print(text)
+        return 0
     tree = args.tree.resolve()
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True, text=True

@@ -28,6 +28,7 @@ in the same run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -67,6 +68,8 @@ class Variant:
     plant_in_router: bool = False  # the plant runs in the router's process
     p2p: bool = False  # every process a Zenoh peer, linked directly: no router hop
     drain_each: bool = False  # copies drained one sample per wake (the drain before batches)
+    lowlatency: bool = False  # Zenoh's low-latency unicast transport (no batching, no QoS)
+    express: bool = False  # puts sent at once, not batched
     copies_via_plant: bool = False  # the plant sends the router one message per sample with
     # the commands it received and its states: the copies without a delivery per message
 
@@ -96,6 +99,10 @@ VARIANTS = (
         cmd_plan_one=True,
         plant_in_router=True,
     ),
+    Variant(
+        "f1", "(a), Zenoh's low-latency transport in every process", copies=True, lowlatency=True
+    ),
+    Variant("f2", "(a), every put express (not batched)", copies=True, express=True),
     Variant(
         "e",
         "(b), and the plant sends the orchestrator one message per sample with its states "
@@ -187,12 +194,22 @@ class Net:
         each listens on its own endpoint and links to those of lower slots."""
         if not self.variant.p2p:
             if slot == 0:
-                return zenoh_config(mode="router", listen=self.endpoints[0])
-            return zenoh_config(mode="client", connect=self.endpoints[0])
-        conf = zenoh_config(mode="peer", listen=self.endpoints[slot])
-        lower = ", ".join(f'"{e}"' for e in self.endpoints[:slot])
-        conf.insert_json5("connect/endpoints", f"[{lower}]")
+                conf = zenoh_config(mode="router", listen=self.endpoints[0])
+            else:
+                conf = zenoh_config(mode="client", connect=self.endpoints[0])
+        else:
+            conf = zenoh_config(mode="peer", listen=self.endpoints[slot])
+            lower = ", ".join(f'"{e}"' for e in self.endpoints[:slot])
+            conf.insert_json5("connect/endpoints", f"[{lower}]")
+        if self.variant.lowlatency:  # every process must agree, or links do not open
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         return conf
+
+    def publisher(self, session: zenoh.Session, key: str) -> zenoh.Publisher:
+        return session.declare_publisher(
+            key, congestion_control=_BLOCK, express=self.variant.express
+        )
 
     def await_everyone(self, session: zenoh.Session, me: str, everyone: list[str]) -> None:
         """Declare `joined/me` (after every subscription of this process), wait for every
@@ -227,19 +244,13 @@ def _run_plant(
     and the periods (ms) on stdout for the parent."""
     n, v = len(shape.sources), net.variant
     if v.states_one:
-        pubs = [session.declare_publisher(net.states, congestion_control=_BLOCK)]
+        pubs = [net.publisher(session, net.states)]
         size = n * shape.state_bytes
     else:
-        pubs = [
-            session.declare_publisher(net.state(i), congestion_control=_BLOCK) for i in range(n)
-        ]
+        pubs = [net.publisher(session, net.state(i)) for i in range(n)]
         size = shape.state_bytes
     stopper = session.declare_publisher(net.stop, congestion_control=_BLOCK)
-    copies = (
-        session.declare_publisher(net.copies, congestion_control=_BLOCK)
-        if v.copies_via_plant
-        else None
-    )
+    copies = net.publisher(session, net.copies) if v.copies_via_plant else None
     cmd_key, state_keys = net.cmd(0), [net.state(i) for i in range(n)]
     received: list[list[Any]] = []
     net.await_everyone(session, me, _names(v, n))
@@ -276,7 +287,7 @@ def router(args: argparse.Namespace) -> int:
         return None if event is None else unbatch(event, pending)
 
     with zenoh.open(net.config(0)) as session:
-        subs = []
+        subs, drains = [], []
         copies = (
             (("state", f"{net.prefix}/robot/*/state"), ("cmd", f"{net.prefix}/robot/*/cmd"))
             if v.copies
@@ -287,7 +298,7 @@ def router(args: argparse.Namespace) -> int:
         for tag, key in copies:  # as orchestrator/fleet.py: channels drained by threads
             sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1 << 16))
             subs.append(sub)
-            (_drain_each if v.drain_each else EventQueue.drain)(events, tag, sub)
+            drains.append((_drain_each if v.drain_each else EventQueue.drain)(events, tag, sub))
         subs.append(session.declare_subscriber(net.stop, events.sample_handler("stop")))
         print("ready", flush=True)
         if v.plant_in_router:
@@ -296,7 +307,7 @@ def router(args: argparse.Namespace) -> int:
                 zenoh.handlers.FifoChannel(1 << 16),
             )
             subs.append(cmds)
-            events.drain("cmd", cmds)
+            drains.append(events.drain("cmd", cmds))
 
             def inbox() -> None:
                 while (event := next_event()) is not None and event[0] != "cmd":
@@ -315,6 +326,8 @@ def router(args: argparse.Namespace) -> int:
                         taken += key is not None and payload is not None
         for sub in subs:
             sub.undeclare()
+        for thread in drains:  # out of Zenoh before the interpreter finalizes (fleet.py)
+            thread.join(timeout=5.0)
     return 0
 
 
@@ -355,12 +368,8 @@ def agent(args: argparse.Namespace) -> int:
             session.declare_subscriber(net.plan(j), lambda s: inbox.put(("plan", b"")))
             for j in sources
         ]
-        cmd = session.declare_publisher(net.cmd(i), congestion_control=_BLOCK)
-        plan = (
-            cmd
-            if v.cmd_plan_one
-            else session.declare_publisher(net.plan(i), congestion_control=_BLOCK)
-        )
+        cmd = net.publisher(session, net.cmd(i))
+        plan = cmd if v.cmd_plan_one else net.publisher(session, net.plan(i))
         net.await_everyone(session, f"a{i}", _names(v, len(shape.sources)))
         plans = 0
         while True:
@@ -388,8 +397,9 @@ def _drain_each(events: EventQueue, tag: str, subscriber: zenoh.Subscriber) -> t
     """The orchestrator's drain before batches: one event, and one wake, per sample."""
 
     def run() -> None:
-        for sample in subscriber:
-            events.put(tag, str(sample.key_expr), sample.payload.to_bytes())
+        with contextlib.suppress(zenoh.ZError):  # undeclared
+            for sample in subscriber:
+                events.put(tag, str(sample.key_expr), sample.payload.to_bytes())
 
     thread = threading.Thread(target=run, name=f"drain {tag}", daemon=True)
     thread.start()
