@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ildmpc.formation import GRAPHS, scale_formation
 from ildmpc.iteration import CONTROLLERS
-from ildmpc.scenario import MAX_ROBOTS, MAX_SAMPLES, Scenario, ScenarioError, load_scenario
+from ildmpc.scenario import (
+    MAX_ROBOTS,
+    MAX_SAMPLES,
+    Scenario,
+    load_scenario,
+    shorten,
+)
 
 DEFAULT_SCENARIO = "lane-change"
 
@@ -164,19 +170,6 @@ class ScenarioChoice:
 
 def scenario_from_args(args: Any) -> Scenario:
     return ScenarioChoice.of(args).load()
-
-
-def shorten(scenario: Scenario, samples: int | None) -> Scenario:
-    """The scenario with T = samples (for short runs), checked like the file's T."""
-    if samples is None or samples == scenario.samples:
-        return scenario
-    if samples < max(2, scenario.horizon):
-        raise ScenarioError(
-            scenario.source,
-            "samples",
-            f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
-        )
-    return replace(scenario, samples=samples)
 
 
 def run_directory(path: Path, option: str = "--out") -> Path:

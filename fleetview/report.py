@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from fleetlink.options import BadInput, shorten
+from fleetlink.options import BadInput
 from fleetview import figures
 from fleetview.figures import RunData, label
 from ildmpc.bound import Bound, centralised_optimum
@@ -104,8 +104,6 @@ def load_run(run_dir: Path, *, with_bound: bool = True) -> Run:
         raise BadInput(f"{store_path}: no finished iteration yet")
     try:
         scenario = scenario_from_meta(meta, where=str(store_path))
-        if isinstance(meta.get("samples"), int):  # a short run (--samples)
-            scenario = shorten(scenario, meta["samples"])
     except (StoreError, ScenarioError) as exc:
         raise BadInput(str(exc)) from None
     if problem := _check_shapes(iterations, scenario, store_path):

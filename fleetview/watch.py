@@ -35,7 +35,14 @@ import zenoh
 from rich import get_console
 from rich.console import Console
 
-from fleetlink.options import DEFAULT_SCENARIO, BadInput, positive_int, positive_seconds
+from fleetlink.options import (
+    DEFAULT_SCENARIO,
+    BadInput,
+    positive_int,
+    positive_seconds,
+    robot_count,
+    sample_count,
+)
 from fleetlink.session import (
     EXIT_FAILURE,
     EXIT_OK,
@@ -86,9 +93,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--controller", choices=CONTROLLERS, default="ildmpc")
     p.add_argument("--iterations", type=positive_int, default=None)
-    p.add_argument("--robots", type=positive_int, default=None)
+    p.add_argument("--robots", type=robot_count, default=None)
     p.add_argument("--nominal", action="store_true")
-    p.add_argument("--samples", type=positive_int, default=None)
+    p.add_argument("--samples", type=sample_count, default=None)
     p.add_argument(
         "--wait",
         type=positive_seconds,

@@ -9,6 +9,7 @@ boundary; everything past `load_scenario` is a frozen dataclass.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
@@ -201,15 +202,28 @@ def resolve_scenario_path(name_or_file: str) -> Path:
     raise ScenarioError(name_or_file, "scenario", f"no such file or built-in scenario ({known})")
 
 
+def shorten(scenario: Scenario, samples: int | None) -> Scenario:
+    """The scenario with T = samples (for short runs), checked like the file's T."""
+    if samples is None or samples == scenario.samples:
+        return scenario
+    if samples < max(2, scenario.horizon):
+        raise ScenarioError(
+            scenario.source,
+            "samples",
+            f"must be ≥ 2 and ≥ the horizon ({scenario.horizon}), got {samples}",
+        )
+    return replace(scenario, samples=samples)
+
+
 def load_scenario(name_or_file: str) -> Scenario:
     path = resolve_scenario_path(name_or_file)
     return scenario_from_dict(read_toml(path), source=str(path))
 
 
 def read_toml(path: Path, *, max_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
-    """A TOML file's tables, or ScenarioError naming the file: one that cannot be read, is
-    larger than `max_bytes` (checked before reading it), is not UTF-8 text, is not TOML,
-    or nests deeper than MAX_NESTING."""
+    """A TOML file's tables (JSON if its name ends in .json), or ScenarioError naming the
+    file: one that cannot be read, is larger than `max_bytes` (checked before reading it),
+    is not UTF-8 text, does not parse, or nests deeper than MAX_NESTING."""
     source = str(path)
     try:
         with path.open("rb") as file:
@@ -227,16 +241,19 @@ def read_toml(path: Path, *, max_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ScenarioError(
-            source, "file", f"not UTF-8 text (byte {exc.start}); a scenario is a TOML file"
+            source, "file", f"not UTF-8 text (byte {exc.start}); expected a TOML file"
         ) from None
+    kind = "json" if path.suffix.lower() == ".json" else "toml"
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "toml", str(exc)) from None
-    except RecursionError:  # the parser recurses once per level
-        raise ScenarioError(source, "toml", f"nested deeper than {MAX_NESTING} levels") from None
+        data = json.loads(text) if kind == "json" else tomllib.loads(text)
+    except ValueError as exc:  # tomllib.TOMLDecodeError and json.JSONDecodeError
+        raise ScenarioError(source, kind, str(exc)) from None
+    except RecursionError:  # both parsers recurse once per level
+        raise ScenarioError(source, kind, f"nested deeper than {MAX_NESTING} levels") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(source, kind, "not a table of fields")
     if _depth(data) > MAX_NESTING:
-        raise ScenarioError(source, "toml", f"nested deeper than {MAX_NESTING} levels")
+        raise ScenarioError(source, kind, f"nested deeper than {MAX_NESTING} levels")
     return data
 
 

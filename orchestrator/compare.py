@@ -22,7 +22,12 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from fleetlink.options import add_scenario_options, default_out, scenario_from_args
+from fleetlink.options import (
+    add_scenario_options,
+    default_out,
+    run_directory,
+    scenario_from_args,
+)
 from ildmpc.bound import centralised_optimum
 from ildmpc.memory import INITIAL, Iteration
 from ildmpc.metrics import overshoot, settling_time
@@ -37,7 +42,7 @@ from orchestrator.simulate import (
     summarise,
     write_summary,
 )
-from runstore.rundir import write_json
+from runstore.rundir import RunLock, write_json
 
 BASELINE_DIR = "rmpc"  # the RMPC run's directory inside a compare run's directory
 CONTROLLERS = ("ildmpc", "dmpc", "rmpc")  # the table's columns, before Φ*'s
@@ -128,9 +133,10 @@ def table(result: dict[str, Any], n: int) -> Table:
 
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
-    out = args.out or default_out("compare", scenario)
+    out = run_directory(args.out or default_out("compare", scenario))
     baseline = out / BASELINE_DIR
     with (
+        RunLock(out, "compare"),  # before anything of the run is written
         open_memory(
             out,
             run_meta(args, scenario, controller="ildmpc", mode="compare", baseline=BASELINE_DIR),

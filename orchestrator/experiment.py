@@ -45,7 +45,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -62,7 +61,7 @@ from ildmpc.iteration import CONTROLLERS
 from ildmpc.memory import INITIAL, LEARNING
 from ildmpc.metrics import stage_costs
 from ildmpc.radio import radio_from_dict
-from ildmpc.scenario import Scenario, ScenarioError
+from ildmpc.scenario import Scenario, ScenarioError, read_toml
 from runstore.rundir import RunLock, write_atomic, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,12 +119,7 @@ def _fail(source: Path, name: str, problem: str) -> ScenarioError:
 
 def load_experiment(path: Path) -> Experiment:
     """Read and validate an experiment file; ScenarioError names the file and the field."""
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise _fail(path, "file", exc.strerror or str(exc)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise _fail(path, "toml", str(exc)) from None
+    data = read_toml(path)  # ScenarioError naming the file: unreadable, too big, not TOML
     for key in data:
         if key not in _TOP:
             raise _fail(path, key, f"unknown field (expected one of {', '.join(_TOP)})")

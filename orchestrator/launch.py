@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import json
 import logging
 import math
 import re
@@ -14,7 +13,6 @@ import secrets
 import shutil
 import sys
 import time
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
@@ -47,7 +45,7 @@ from fleetview.foxglove import add_foxglove_options, bridge_from_args
 from fleetview.watch import subscribe
 from ildmpc.memory import Iteration
 from ildmpc.radio import RadioConfig, planned_delays, radio_from_dict
-from ildmpc.scenario import Scenario
+from ildmpc.scenario import Scenario, ScenarioError, read_toml
 from orchestrator.fleet import Fleet, FleetConfig, FleetFailure, ListenError
 from orchestrator.simulate import add_report_option, finish, phi_table
 from orchestrator.supervision import (
@@ -140,12 +138,9 @@ def radio_from_args(args: argparse.Namespace, scenario: Scenario) -> RadioConfig
     if path is not None:
         source = str(path)
         try:
-            text = path.read_text(encoding="utf-8")
-            data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-        except OSError as exc:
-            raise BadInput(f"--radio: {path}: {exc.strerror or exc}") from None
-        except ValueError as exc:
-            raise BadInput(f"--radio: {path}: not TOML or JSON: {exc}") from None
+            data = read_toml(path)  # bounded in size and nesting, like a scenario file
+        except ScenarioError as exc:
+            raise BadInput(f"--radio: {exc}") from None
         if not isinstance(data.get("radio"), dict):
             raise BadInput(f"--radio: {path}: no [radio] table")
         table = dict(data["radio"])

@@ -13,7 +13,13 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from fleetlink.options import BadInput, add_scenario_options, default_out, scenario_from_args
+from fleetlink.options import (
+    BadInput,
+    add_scenario_options,
+    default_out,
+    run_directory,
+    scenario_from_args,
+)
 from ildmpc.memory import Iteration
 from ildmpc.scenario import Scenario
 from ildmpc.simulate import RunResult, simulate
@@ -136,7 +142,7 @@ def summarise(result: RunResult, mode: str) -> dict:
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     console = Console()
-    out = args.out or default_out("simulate", scenario)
+    out = run_directory(args.out or default_out("simulate", scenario))
     meta = run_meta(args, scenario, controller=args.controller, mode="simulate")
     with RunLock(out, "simulate"), open_memory(out, meta) as store:
         result = simulate(

@@ -69,6 +69,7 @@ from ildmpc.scenario import (
     load_scenario,
     resolve_scenario_path,
     scenario_from_dict,
+    shorten,
 )
 from runstore.rundir import RunDirError, fsync_directory, os_problem, write_atomic
 
@@ -832,7 +833,8 @@ def _first_difference(old: Any, new: Any, prefix: str) -> str | None:
 
 def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario:
     """The scenario a run used, rebuilt from its store's metadata (see `scenario_meta`):
-    from the stored text when there is one, else from the file it names."""
+    from the stored text when there is one, else from the file it names; with the run's
+    robots, graph, nominal model and samples per iteration."""
     text = meta.get("scenario_text")
     if isinstance(text, str):
         source = f"{where}: scenario_text"
@@ -853,7 +855,13 @@ def scenario_from_meta(meta: dict[str, Any], *, where: str = "meta") -> Scenario
     scenario = scale_formation(scenario, robots, graph=graph, seed=int(meta.get("graph_seed", 0)))
     if meta.get("nominal"):
         scenario = scenario.nominal()
-    return scenario
+    samples = meta.get("samples", scenario.samples)  # a short run (--samples)
+    if isinstance(samples, bool) or not isinstance(samples, int):
+        raise StoreError(f"{where}: samples: must be a whole number, got {samples!r}")
+    try:
+        return shorten(scenario, samples)
+    except ScenarioError as exc:
+        raise StoreError(f"{where}: samples: {exc.problem}") from None
 
 
 def _scenario_from_file(meta: dict[str, Any], where: str) -> Scenario:

@@ -130,3 +130,59 @@ def test_a_child_refuses_counts_beyond_their_limits(child: str) -> None:
     result = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and "--robots" in result.stderr
+
+
+@pytest.mark.parametrize("command", ["simulate", "compare"])
+@pytest.mark.parametrize("under", [False, True])
+def test_an_in_process_run_refuses_an_out_that_is_a_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, under: bool
+) -> None:
+    """simulate and compare check --out as launch does, before anything is computed."""
+    file = tmp_path / "notes.txt"
+    file.write_text("mine\n")
+    out = file / "run" if under else file
+    err = refused([command, "--out", str(out), *SHORT], capsys)
+    assert "--out" in err and "not a directory" in err
+    assert file.read_text() == "mine\n"
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "problem"),
+    [
+        ("deep.toml", "[radio]\nx = " + "[" * 3000 + "]" * 3000 + "\n", "nested deeper"),
+        ("deep.json", '{"radio": ' + "[" * 3000 + "]" * 3000 + "}", "nested deeper"),
+        ("binary.toml", bytes(range(256)).decode("latin-1"), "UTF-8"),
+        ("list.json", "[1, 2]", "not a table"),
+        (
+            "big.toml",
+            "[radio]\n" + ("#" + "x" * 99 + "\n") * ((MAX_FILE_BYTES // 100) + 1),
+            "limit",
+        ),
+    ],
+    ids=["deep-toml", "deep-json", "binary", "json-list", "too-big"],
+)
+def test_a_radio_file_is_bounded_like_a_scenario(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, content: str, problem: str
+) -> None:
+    radio = tmp_path / name
+    radio.write_bytes(content.encode("latin-1" if name.startswith("binary") else "utf-8"))
+    err = refused(["launch", "--out", str(tmp_path / "r"), "--radio", str(radio), *SHORT], capsys)
+    assert "--radio" in err and str(radio) in err and problem in err
+    assert not (tmp_path / "r" / "memory.sqlite").exists()
+
+
+def test_an_experiment_file_that_is_not_text(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    experiment = tmp_path / "sweep.toml"
+    experiment.write_bytes(bytes(range(256)) * 4)
+    err = refused(["experiment", str(experiment)], capsys)
+    assert str(experiment) in err and "UTF-8" in err
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--robots", MAX_ROBOTS + 1), ("--samples", MAX_SAMPLES + 1)]
+)
+def test_watch_bounds_its_counts(capsys: pytest.CaptureFixture[str], flag: str, value: int) -> None:
+    err = refused(["watch", "--connect", "tcp/127.0.0.1:9", flag, str(value)], capsys)
+    assert flag in err

@@ -21,7 +21,7 @@ from fleetview.report import FIGURE_DIR, FIGURES, REPORT
 from ildmpc.bound import centralised_optimum
 from ildmpc.scenario import load_scenario
 from orchestrator.cli import main
-from runstore.store import IterationStore, scenario_from_meta
+from runstore.store import IterationStore, StoreError, scenario_from_meta
 
 SAMPLES = 40
 
@@ -215,6 +215,17 @@ def test_scenario_from_meta_rebuilds_size_and_nominal() -> None:
     # A built-in scenario is still found by name when its file has moved.
     moved = {"scenario_source": "/nowhere/lane-change.toml", "scenario_arg": "lane-change"}
     assert scenario_from_meta(moved).n == 5
+
+
+def test_scenario_from_meta_rebuilds_a_short_run() -> None:
+    """A run of --samples 30 has T = 30 in every reader of its store, not the file's 200."""
+    base = load_scenario("lane-change")
+    meta = {"scenario_source": base.source, "robots": 5, "samples": 30}
+    assert scenario_from_meta(meta).samples == 30
+    assert scenario_from_meta({**meta, "samples": 200}).samples == 200
+    for bad in (1, "30", True):
+        with pytest.raises(StoreError, match="samples"):
+            scenario_from_meta({**meta, "samples": bad})
 
 
 def test_world_positions_follow_the_path_frame() -> None:
