@@ -129,6 +129,7 @@ class Agent:
             for j in self.sources
         }
         self.rates = {j: scenario.robots[j].rho_rate for j in self.sources}
+        self.rho0 = {j: scenario.robots[j].rho0 for j in self.sources}
         self.learner = RobotLearner(scenario, robot)
         self.controller: RobotController | None = None
         self.listens_to: tuple[int, ...] = ()
@@ -281,13 +282,9 @@ class Agent:
         clock = seen[1] if seen is not None and seen[0] == msg.q else -1
         if not msg.initial and msg.k > clock + 1:
             raise Rejected(RANGE, f"plan {msg.order} ahead of this agent's sample {clock}")
-        spec = self.scenario.robots[msg.robot]
+        j = msg.robot
         why = out_of_reach(
-            np.asarray(msg.rho),
-            msg.k,
-            rho0=spec.rho0,
-            rate=spec.rho_rate,
-            step=self.reach[msg.robot],
+            msg.rho, msg.k, rho0=self.rho0[j], rate=self.rates[j], step=self.reach[j]
         )
         if why is not None:
             raise Rejected(RANGE, f"plan {msg.order} of robot {msg.robot + 1}: {why}")
