@@ -28,6 +28,7 @@ import logging
 import math
 import re
 import secrets
+import threading
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -313,6 +314,40 @@ def parse_credentials(data: bytes) -> Credentials:
     return Credentials(str(identity), key(body.get("receive"), "receive"), send)
 
 
+# Origins whose bytes (and tagging plan) a process keeps: a fleet's keys are a few per
+# robot, memory keys one per robot and iteration; past this many the cache starts over.
+_CACHED_ORIGINS = 4096
+_BLOCK_SIZE = 64  # SHA-256's block: HMAC's key pads are this long (RFC 2104)
+_IPAD = bytes(x ^ 0x36 for x in range(256))
+_OPAD = bytes(x ^ 0x5C for x in range(256))
+
+
+class KeyedMac:
+    """HMAC-SHA256 under one key, truncated to a tag (RFC 2104, what `hmac.new` computes):
+    the key's inner and outer pads are hashed once, here, and each tag starts from copies
+    of those two states — per message two copies of hashlib's C objects, instead of the
+    `hmac` module's Python wrapper around them (tests/test_wire.py checks it against
+    `hmac`)."""
+
+    __slots__ = ("_inner", "_outer")
+
+    def __init__(self, key: bytes) -> None:
+        if len(key) > _BLOCK_SIZE:
+            key = hashlib.sha256(key).digest()
+        key = key.ljust(_BLOCK_SIZE, b"\0")
+        self._inner = hashlib.sha256(key.translate(_IPAD))
+        self._outer = hashlib.sha256(key.translate(_OPAD))
+
+    def tag(self, *parts: bytes) -> bytes:
+        """The first TAG_BYTES of HMAC-SHA256(key, b"".join(parts))."""
+        inner = self._inner.copy()
+        for part in parts:
+            inner.update(part)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_BYTES]
+
+
 def _block_header(length: int) -> bytes:
     """msgpack's header of a bin of `length` bytes (the smallest, as msgpack packs it)."""
     if length < 1 << 8:
@@ -350,11 +385,12 @@ class Auth:
         self.keys = Keys(run_id)
         self._me = receiver_id(creds.identity).to_bytes(4, "big")
         self._receive = creds.receive
-        self._send = {
-            name: hmac.new(key, digestmod=hashlib.sha256) for name, key in creds.send.items()
-        }
-        self._incoming: dict[str, Any] = {}  # sender → HMAC keyed with K(sender → me)
-        self._plans: dict[tuple[str, str, int | None], list[tuple[bytes, Any]]] = {}
+        self._send = {name: KeyedMac(key) for name, key in creds.send.items()}
+        self._incoming: dict[str, KeyedMac] = {}  # sender → keyed with K(sender → me)
+        self._plans: dict[tuple[str, str, int | None], list[tuple[bytes, KeyedMac]]] = {}
+        # Per (origin, kind, sender): the origin's bytes as tagged, and its plan's entries.
+        self._sealing: dict[tuple[str, str, str], tuple[bytes, list[tuple[bytes, KeyedMac]]]] = {}
+        self._origins: dict[str, bytes] = {}  # origin → its bytes as checked (origin ‖ 0)
 
     # ------------------------------------------------------------ sending
 
@@ -389,7 +425,7 @@ class Auth:
     def _plan_audience(self, sender: str) -> list[str]:
         return [name for name in self._send if name.startswith("agent/")]
 
-    def _send_mac(self, sender: str, receiver: str) -> Any:
+    def _send_mac(self, sender: str, receiver: str) -> KeyedMac:
         if sender != self.identity:
             raise ValueError(f"{self.identity} cannot tag a message of {sender}")
         return self._send[receiver]
@@ -398,9 +434,29 @@ class Auth:
         """The body packed with its tag block as the map's last entry, `mac`: for each
         receiver (ids ascending) its 4-byte id and 16-byte tag, then the count (2 bytes)."""
         sender, kind = str(body.get("sender")), str(body.get("type"))
-        robot = _robot_in(origin, self.keys._depth)
+        sealing = self._sealing.get((origin, kind, sender))
+        if sealing is None:
+            if len(self._sealing) >= _CACHED_ORIGINS:
+                self._sealing.clear()
+            sealing = self._sealing[(origin, kind, sender)] = (
+                origin.encode() + b"\0",
+                self._plan(kind, sender, _robot_in(origin, self.keys._depth)),
+            )
+        prefix, plan = sealing
+        size = len(plan) * ENTRY_BYTES + 2
+        body.pop("mac", None)
+        body["mac"] = bytes(size)
+        signed = _pack(body)[:-size]
+        parts = [signed]
+        for ident, keyed in plan:
+            parts += (ident, keyed.tag(prefix, signed))
+        parts.append(len(plan).to_bytes(2, "big"))
+        return b"".join(parts)
+
+    def _plan(self, kind: str, sender: str, robot: int | None) -> list[tuple[bytes, KeyedMac]]:
+        """Per (kind, sender, robot): the receivers' ids (ascending) and their keyed MACs."""
         plan = self._plans.get((kind, sender, robot))
-        if plan is None:  # per (kind, sender, robot): the receivers' ids and keyed HMACs
+        if plan is None:
             if not self._tags_as(sender):
                 raise ValueError(f"{self.identity} cannot tag a message of {sender}")
             receivers = sorted(self.audience(kind, sender, robot), key=receiver_id)
@@ -408,33 +464,19 @@ class Auth:
                 (receiver_id(r).to_bytes(4, "big"), self._send_mac(sender, r)) for r in receivers
             ]
             self._plans[(kind, sender, robot)] = plan
-        size = len(plan) * ENTRY_BYTES + 2
-        body.pop("mac", None)
-        body["mac"] = bytes(size)
-        signed = _pack(body)[:-size]
-        data = origin.encode() + b"\0" + signed
-        parts = [signed]
-        for ident, keyed in plan:
-            mac = keyed.copy()
-            mac.update(data)
-            parts += (ident, mac.digest()[:TAG_BYTES])
-        parts.append(len(plan).to_bytes(2, "big"))
-        return b"".join(parts)
+        return plan
 
     def relay_tag(self, key: str, payload: bytes, to: str) -> bytes:
         """The plant's tag on a copy it relays on radio key `key` to `to` (a Zenoh
         attachment): a republished original, or a copy moved to another key, has none."""
-        mac = self._send_mac(PLANT, to).copy()
-        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
-        return mac.digest()[:TAG_BYTES]
+        return self._send_mac(PLANT, to).tag(b"relay\0", key.encode(), b"\0", payload)
 
     # ------------------------------------------------------------ receiving
 
-    def _incoming_mac(self, sender: str) -> Any:
+    def _incoming_mac(self, sender: str) -> KeyedMac:
         mac = self._incoming.get(sender)
         if mac is None:
-            mac = hmac.new(pair_key(self._receive, sender), digestmod=hashlib.sha256)
-            self._incoming[sender] = mac
+            mac = self._incoming[sender] = KeyedMac(pair_key(self._receive, sender))
         return mac
 
     @staticmethod
@@ -455,18 +497,22 @@ class Auth:
         """Raises Rejected(forged) unless `payload` carries, for this process, the tag
         `sender` makes of everything before the tag block; returns the block's size."""
         end, count = self._block(payload)
-        data = origin.encode() + b"\0" + payload[:end]
-        self._verify(sender, data, payload, end, count)
+        prefix = self._origins.get(origin)
+        if prefix is None:
+            if len(self._origins) >= _CACHED_ORIGINS:
+                self._origins.clear()
+            prefix = self._origins[origin] = origin.encode() + b"\0"
+        self._verify(sender, (prefix, memoryview(payload)[:end]), payload, end, count)
         return len(payload) - end
 
-    def _verify(self, sender: str, data: bytes, payload: bytes, end: int, count: int) -> None:
+    def _verify(
+        self, sender: str, data: tuple[bytes, memoryview], payload: bytes, end: int, count: int
+    ) -> None:
         me = self._me
         for at in range(end, end + count * ENTRY_BYTES, ENTRY_BYTES):
             if payload[at : at + 4] == me:
-                mac = self._incoming_mac(sender).copy()
-                mac.update(data)
                 tag = payload[at + 4 : at + ENTRY_BYTES]
-                if hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+                if hmac.compare_digest(tag, self._incoming_mac(sender).tag(*data)):
                     return
                 raise Rejected(FORGED, f"the authentication tag for {self.identity} is wrong")
         raise Rejected(FORGED, f"no authentication tag for {self.identity}")
@@ -476,9 +522,8 @@ class Auth:
         `key` for this process."""
         if tag is None or len(tag) != TAG_BYTES:
             raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
-        mac = self._incoming_mac(PLANT).copy()
-        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
-        if not hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+        mac = self._incoming_mac(PLANT).tag(b"relay\0", key.encode(), b"\0", payload)
+        if not hmac.compare_digest(tag, mac):
             raise Rejected(FORGED, "the plant's relay tag is wrong")
 
 
@@ -509,7 +554,7 @@ class Dealer(Auth):
             memory_readers,
         )
         self._receives: dict[str, bytes] = {}  # identity → its receiving secret, as needed
-        self._pairs: dict[tuple[str, str], Any] = {}
+        self._pairs: dict[tuple[str, str], KeyedMac] = {}
 
     def credentials(self, identity: str) -> Credentials:
         """What process `identity` is given: its receiving secret and its send keys."""
@@ -528,11 +573,11 @@ class Dealer(Auth):
             secret = self._receives[name] = receive_secret(self.master, name)
         return secret
 
-    def _pair(self, sender: str, receiver: str) -> Any:
+    def _pair(self, sender: str, receiver: str) -> KeyedMac:
         mac = self._pairs.get((sender, receiver))
         if mac is None:
             key = pair_key(self._receive_of(receiver), sender)
-            mac = self._pairs[(sender, receiver)] = hmac.new(key, digestmod=hashlib.sha256)
+            mac = self._pairs[(sender, receiver)] = KeyedMac(key)
         return mac
 
     def _tags_as(self, sender: str) -> bool:
@@ -551,26 +596,26 @@ class Dealer(Auth):
             return []
         return [agent_name(i) for i in self.plan_receivers(j)]
 
-    def _send_mac(self, sender: str, receiver: str) -> Any:
+    def _send_mac(self, sender: str, receiver: str) -> KeyedMac:
         return self._pair(sender, receiver)
 
-    def _verify(self, sender: str, data: bytes, payload: bytes, end: int, count: int) -> None:
+    def _verify(
+        self, sender: str, data: tuple[bytes, memoryview], payload: bytes, end: int, count: int
+    ) -> None:
         for at in range(end, end + count * ENTRY_BYTES, ENTRY_BYTES):
             name = _identity_of(int.from_bytes(payload[at : at + 4], "big"), self.robots)
             if name is None:
                 raise Rejected(FORGED, "a tag for no identity of the fleet")
-            mac = self._pair(sender, name).copy()
-            mac.update(data)
-            if not hmac.compare_digest(payload[at + 4 : at + ENTRY_BYTES], mac.digest()[:16]):
+            tag = self._pair(sender, name).tag(*data)
+            if not hmac.compare_digest(payload[at + 4 : at + ENTRY_BYTES], tag):
                 raise Rejected(FORGED, f"the authentication tag for {name} is wrong")
 
     def check_relay(self, key: str, payload: bytes, tag: bytes | None) -> None:
         to = _robot_in(key, self.keys._depth)
         if tag is None or to is None:
             raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
-        mac = self._pair(PLANT, agent_name(to)).copy()
-        mac.update(b"relay\0" + key.encode() + b"\0" + payload)
-        if not hmac.compare_digest(tag, mac.digest()[:TAG_BYTES]):
+        mac = self._pair(PLANT, agent_name(to)).tag(b"relay\0", key.encode(), b"\0", payload)
+        if not hmac.compare_digest(tag, mac):
             raise Rejected(FORGED, "the plant's relay tag is wrong")
 
 
@@ -743,8 +788,24 @@ class JoinMsg:
 # --------------------------------------------------------------------------- encoding
 
 
+_packers = threading.local()
+
+
 def _pack(body: dict[str, Any]) -> bytes:
-    return msgpack.packb(body, use_bin_type=True)
+    # One Packer per thread, reused: msgpack.packb makes a new one per call, which costs
+    # more than packing a state (a Packer is not thread-safe, hence one per thread).
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(body)
+
+
+def _float_list(values: FloatArray | Sequence[float]) -> list[float]:
+    """The values as Python floats (a vector's `tolist` is ~10x faster than float() of
+    each numpy scalar, and gives the same floats)."""
+    if type(values) is np.ndarray and values.ndim == 1:
+        return values.astype(float, copy=False).tolist()
+    return [float(v) for v in values]
 
 
 def _out(body: dict[str, Any], auth: Auth | None, origin: Callable[[Keys], str]) -> bytes:
@@ -774,9 +835,9 @@ def encode_state(
 ) -> bytes:
     body = _envelope(STATE, PLANT, q, k)
     body.update(
-        x=[float(v) for v in x],
+        x=_float_list(x),
         rho=float(rho),
-        u=[float(v) for v in u],
+        u=_float_list(u),
         held=bool(held),
         rejected=int(rejected),
     )
@@ -804,7 +865,7 @@ def encode_cmd(
 ) -> bytes:
     body = _envelope(CMD, agent_name(robot), q, k)
     body.update(
-        u=[float(v) for v in u],
+        u=_float_list(u),
         solve_ms=float(solve_ms),
         residual=float(residual),
         status=str(status)[:MAX_STATUS],
@@ -839,7 +900,7 @@ def encode_plan(
     body = _envelope(PLAN, agent_name(robot), q, k)
     body.update(
         rho=np.asarray(rho, dtype=float).tolist(),
-        x=[float(v) for v in x],
+        x=_float_list(x),
         initial=bool(initial),
     )
     return _out(body, auth, lambda keys: keys.plan(robot))

@@ -766,3 +766,21 @@ def test_a_tag_made_as_docs_protocol_md_says_is_the_encoders_tag() -> None:
     made = wire.encode_plan(1, 3, 7, np.arange(11.0), np.zeros(3), auth=AUTH.auth("agent/2"))
     assert by_hand == made
     assert wire.decode_plan(by_hand, 1, LIMITS, auth=AUTH.auth("agent/4")).k == 7
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    key=st.binary(min_size=0, max_size=150),
+    parts=st.lists(st.binary(max_size=300), max_size=4),
+)
+def test_a_keyed_mac_is_hmac_sha256_of_its_parts_joined(key: bytes, parts: list[bytes]) -> None:
+    """`KeyedMac` hashes the key's pads once and tags from copies: the same first 16 bytes
+    as `hmac` over the parts joined, for keys shorter and longer than SHA-256's block."""
+    import hashlib
+    import hmac
+
+    mac = wire.KeyedMac(key)
+    expected = hmac.new(key, b"".join(parts), hashlib.sha256).digest()[:16]
+    assert mac.tag(*parts) == expected
+    assert mac.tag(*parts) == expected  # its pads' states are copied, never consumed
+    assert mac.tag(*(memoryview(p) for p in parts)) == expected
