@@ -250,17 +250,18 @@ class Agent:
         try:
             self._check_relayed(key, payload, relay)
             msg = decode_plan(payload, j, self.limits)
-            order = msg.order
-            if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
-                if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
+            order, seen = msg.order, self.plan_seen[j]
+            fresh = newer(*order, seen)
+            if not fresh or msg.q < self.q:
+                if order == seen and payload != self.plan_bytes[j]:
                     raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
-                if newer(*order, self.plan_seen[j]):
+                if fresh:
                     # Late, not stale: an authentic plan newer than any of j's we have, of
                     # an iteration this agent has left (a neighbour's last plans can trail
                     # the next start on a loaded machine). Of no use, and nothing wrong:
                     # counting it made rejection counts depend on the machine's load.
                     return
-                raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
+                raise Rejected(STALE, f"plan {order} after {seen}")
             self._check_plan(msg)
         except Rejected as exc:
             self.rejections.add(key, exc)

@@ -357,6 +357,15 @@ def _block_header(length: int) -> bytes:
     return b"\xc6" + length.to_bytes(4, "big")
 
 
+def _trailer(count: int) -> bytes:
+    """What precedes a tag block of `count` entries: the `mac` key and its bin header."""
+    return b"\xa3mac" + _block_header(count * ENTRY_BYTES + 2)
+
+
+# The trailers of the blocks a fleet's messages carry (a receiver per tag; more are rare).
+_TRAILERS = {count * ENTRY_BYTES + 2: _trailer(count) for count in range(1, 65)}
+
+
 def _robot_in(origin: str, depth: int) -> int | None:
     """The 0-based robot a key names (robot/<i>/…, radio/<i>/…, memory/<i>/…, join/<i>)."""
     parts = origin.split("/")
@@ -487,7 +496,7 @@ class Auth:
             raise Rejected(FORGED, "no authentication tag")
         count = int.from_bytes(payload[-2:], "big")
         size = count * ENTRY_BYTES + 2
-        trailer = b"\xa3mac" + _block_header(size)
+        trailer = _TRAILERS.get(size) or _trailer(count)
         end = len(payload) - size
         if count == 0 or end < len(trailer) or not payload.endswith(trailer, 0, end):
             raise Rejected(FORGED, "no authentication tag")
@@ -1329,5 +1338,7 @@ class Rejections:
 
     def take_by_reason(self) -> dict[str, int]:
         """Rejections per reason since the previous take (for the next report)."""
+        if not self._pending:  # the usual sample: nothing rejected, nothing to allocate
+            return {}
         pending, self._pending = dict(self._pending), Counter()
         return pending

@@ -341,7 +341,9 @@ class PlantEmulator:
         x, rho = self.plant.x, self.plant.rho
         payloads = []
         for i, pub in enumerate(self.state_pubs):
-            rejected, self.rejected[i] = self.rejected[i], Counter()
+            rejected = self.rejected[i]
+            if rejected:  # a new counter only after a rejection (the usual sample has none)
+                self.rejected[i] = Counter()
             radio = relay.medium.take_counts(i) if relay is not None else None
             payload = encode_state(
                 i,
