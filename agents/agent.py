@@ -129,6 +129,7 @@ class Agent:
             for j in self.sources
         }
         self.rates = {j: scenario.robots[j].rho_rate for j in self.sources}
+        self.rho0 = {j: scenario.robots[j].rho0 for j in self.sources}
         self.learner = RobotLearner(scenario, robot)
         self.controller: RobotController | None = None
         self.listens_to: tuple[int, ...] = ()
@@ -249,17 +250,18 @@ class Agent:
         try:
             self._check_relayed(key, payload, relay)
             msg = decode_plan(payload, j, self.limits)
-            order = msg.order
-            if not newer(*order, self.plan_seen[j]) or msg.q < self.q:
-                if order == self.plan_seen[j] and payload != self.plan_bytes[j]:
+            order, seen = msg.order, self.plan_seen[j]
+            fresh = newer(*order, seen)
+            if not fresh or msg.q < self.q:
+                if order == seen and payload != self.plan_bytes[j]:
                     raise Rejected(CONFLICT, f"a second, different plan {order} of robot {j + 1}")
-                if newer(*order, self.plan_seen[j]):
+                if fresh:
                     # Late, not stale: an authentic plan newer than any of j's we have, of
                     # an iteration this agent has left (a neighbour's last plans can trail
                     # the next start on a loaded machine). Of no use, and nothing wrong:
                     # counting it made rejection counts depend on the machine's load.
                     return
-                raise Rejected(STALE, f"plan {order} after {self.plan_seen[j]}")
+                raise Rejected(STALE, f"plan {order} after {seen}")
             self._check_plan(msg)
         except Rejected as exc:
             self.rejections.add(key, exc)
@@ -281,13 +283,9 @@ class Agent:
         clock = seen[1] if seen is not None and seen[0] == msg.q else -1
         if not msg.initial and msg.k > clock + 1:
             raise Rejected(RANGE, f"plan {msg.order} ahead of this agent's sample {clock}")
-        spec = self.scenario.robots[msg.robot]
+        j = msg.robot
         why = out_of_reach(
-            np.asarray(msg.rho),
-            msg.k,
-            rho0=spec.rho0,
-            rate=spec.rho_rate,
-            step=self.reach[msg.robot],
+            msg.rho, msg.k, rho0=self.rho0[j], rate=self.rates[j], step=self.reach[j]
         )
         if why is not None:
             raise Rejected(RANGE, f"plan {msg.order} of robot {msg.robot + 1}: {why}")
