@@ -232,6 +232,22 @@ class Net:
                     )
                 time.sleep(0.05)
 
+    def await_departure(self, session: zenoh.Session, me: str, others: set[str]) -> None:
+        """Stay until `others` have gone (their `ready` tokens with them): a put just before
+        a session closes may never leave it, and the stop must reach everyone. The agents
+        leave first, then the router's process, then the plant."""
+        deadline, left = time.monotonic() + READY_TIMEOUT_S, others
+        while time.monotonic() < deadline:
+            left = others & {
+                str(r.ok.key_expr).rsplit("/", 1)[1]
+                for r in session.liveliness().get(f"{self.prefix}/ready/*", timeout=2.0)
+                if r.ok is not None
+            }
+            if not left:
+                return
+            time.sleep(0.02)
+        raise SystemExit(f"{me}: still there after the stop: {sorted(left)}")
+
 
 def _names(variant: Variant, n: int) -> list[str]:
     return ["router", *([] if variant.plant_in_router else ["plant"]), *(f"a{i}" for i in range(n))]
@@ -272,6 +288,7 @@ def _run_plant(
     print("done", flush=True)
     print(json.dumps(periods), flush=True)
     stopper.put(b"stop")
+    net.await_departure(session, me, set(_names(v, n)) - {me})
 
 
 def router(args: argparse.Namespace) -> int:
@@ -324,6 +341,8 @@ def router(args: argparse.Namespace) -> int:
                 if event[0] == "copies":  # and would handle each state and command in it
                     for key, payload in msgpack.unpackb(event[2]):
                         taken += key is not None and payload is not None
+            agents = {name for name in _names(v, len(shape.sources)) if name.startswith("a")}
+            net.await_departure(session, "router", agents)
         for sub in subs:
             sub.undeclare()
         for thread in drains:  # out of Zenoh before the interpreter finalizes (fleet.py)
