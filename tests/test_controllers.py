@@ -105,27 +105,69 @@ def test_the_pure_core_imports_no_network_ui_or_storage() -> None:
     assert out.stdout.strip() == "[]"
 
 
-def test_dense_qp_fast_path_agrees_with_the_osqp_wrapper() -> None:
+def _clarabel_qp(p, a, lower, upper, q):
+    """An independent solve of min ½zᵀPz + qᵀz, lower ≤ Az ≤ upper (Clarabel, rows split)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    equal = lower == upper
+    above = ~equal & np.isfinite(upper)
+    below = ~equal & np.isfinite(lower)
+    rows = sp.csc_matrix(np.vstack([a[equal], a[above], -a[below]]))
+    b = np.concatenate([upper[equal], upper[above], -lower[below]])
+    cones = [
+        clarabel.ZeroConeT(int(equal.sum())),
+        clarabel.NonnegativeConeT(len(b) - int(equal.sum())),
+    ]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
+    solution = clarabel.DefaultSolver(
+        sp.triu(sp.csc_matrix(p), format="csc"), q, rows, b, cones, settings
+    ).solve()
+    assert str(solution.status) == "Solved"
+    return np.asarray(solution.x)
+
+
+def test_dense_qp_agrees_with_an_interior_point_solver() -> None:
+    """DAQP's active-set point against Clarabel's, with active bounds, equality rows and
+    general rows whose entries change between solves (a safe set of several iterations)."""
     import scipy.sparse as sp
 
     from ildmpc.controllers.condensed import DenseQP
 
     rng = np.random.default_rng(0)
-    m = rng.normal(size=(6, 6))
-    p = m @ m.T + np.eye(6)
-    a = sp.csc_matrix(np.vstack([np.eye(6), np.ones((1, 6))]))
-    lower = np.concatenate([np.full(6, -0.3), [1.0]])
-    upper = np.concatenate([np.full(6, np.inf), [1.0]])
-    qp = DenseQP(p, a, lower, upper)
-    for _ in range(3):
-        q = rng.normal(size=6)
-        qp.lower[:6] = -rng.uniform(0.1, 0.5, size=6)
-        z, status = qp.solve(q, lower=qp.lower, upper=qp.upper)
+    n = 8
+    m = rng.normal(size=(n, n))
+    p = m @ m.T + 0.1 * np.eye(n)
+    general = np.vstack([np.ones((1, n)), rng.normal(size=(2, n))])
+    a = np.vstack([np.eye(5, n), general])  # bounds on z[:5], then three general rows
+    lower = np.concatenate([np.full(5, -0.3), [1.0], [-np.inf, 0.2]])
+    upper = np.concatenate([np.full(5, np.inf), [1.0], [0.5, 0.2]])
+    qp = DenseQP(p, sp.csc_matrix(a), lower, upper)
+    assert qp.simple == 5 and qp.general.shape == (3, n)
+    active = 0
+    for _ in range(6):
+        q = 3.0 * rng.normal(size=n)
+        qp.lower[:5] = -rng.uniform(0.05, 0.5, size=5)
+        qp.upper[-1] = qp.lower[-1] = rng.uniform(-0.5, 0.5)  # an equality row moves
+        values = rng.normal(size=2)
+        index = np.array([2 * n + 1, 2 * n + 6])  # entries of the last general row
+        a[5:].flat[index] = values
+        z, status = qp.solve(q, lower=qp.lower, upper=qp.upper, a_values=values, a_index=index)
         assert status == "solved"
-        # The wrapper solves again from the same warm start: the same point to tolerance.
-        reference = qp.solver.solve(raise_error=False)
-        np.testing.assert_allclose(z, reference.x, atol=1e-4)
-        assert np.all(z >= qp.lower[:6] - 1e-5) and abs(z.sum() - 1.0) < 1e-5
+        bounds_lower = np.where(qp.lower <= -1e30, -np.inf, qp.lower)
+        bounds_upper = np.where(qp.upper >= 1e30, np.inf, qp.upper)
+        reference = _clarabel_qp(p, a, bounds_lower, bounds_upper, q)
+        np.testing.assert_allclose(z, reference, atol=1e-6)
+        assert np.all(z[:5] >= qp.lower[:5] - 1e-9)
+        assert abs(z.sum() - 1.0) < 1e-9 and abs(a[-1] @ z - qp.upper[-1]) < 1e-9
+        active += int(np.sum(np.abs(z[:5] - qp.lower[:5]) < 1e-9))
+        # The fallback for a problem DAQP gives up on solves the same problem.
+        fallback, fallback_status = qp._interior_point(q, qp.lower, qp.upper, "test")
+        assert fallback_status == "solved"
+        np.testing.assert_allclose(fallback, reference, atol=1e-5)
+    assert active > 0  # the bounds did bind somewhere: the test exercises the active set
 
 
 def test_rmpc_sparse_and_condensed_forms_agree() -> None:

@@ -1,19 +1,25 @@
-"""Condensed predictions and the small dense QP that DMPC and ILDMPC solve with OSQP.
+"""Condensed predictions and the small dense QP that DMPC and ILDMPC solve with DAQP.
 
 The model is linear, so the states over the horizon are an affine function of the inputs:
 [X(1); …; X(N)] = F x0 + G U + E e, with e the learned one-step offsets, and
 ρ(t) = ρ(0) + t·rate + (L U)_t. Eliminating the states leaves a QP in the 2N inputs (plus
-ILDMPC's few safe-set weights) with box constraints: an order of magnitude fewer
-variables than the sparse form and a problem OSQP solves in a few dozen iterations. Every
-matrix is built once per horizon length; a sample updates vectors (and, for a safe set of
-more than one iteration, the few entries of P that couple inputs and weights).
+ILDMPC's few safe-set weights and terminal slacks) with box constraints and a handful of
+equality rows. Every matrix is built once per horizon length; a sample updates vectors
+(and, for a safe set of more than one iteration, the few entries of A that couple the
+terminal rows and the weights).
+
+Such a problem (two or three dozen variables, a dense positive definite P) is what a dual
+active-set method is made for: DAQP factors P once per horizon, starts every solve from the
+last one's active set and, with the box rarely active, typically needs a single iteration —
+about 5 µs against ~25 µs of 30 ADMM iterations of OSQP, which this replaced; and its point
+is the problem's exact minimiser, not one within a residual tolerance.
 """
 
 from __future__ import annotations
 
 import clarabel
+import daqp
 import numpy as np
-import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
@@ -21,61 +27,41 @@ from ildmpc.controllers.base import SOLVED
 
 FloatArray = NDArray[np.float64]
 
-OSQP_SETTINGS = {
-    "verbose": False,
-    "eps_abs": 1e-6,
-    "eps_rel": 1e-6,
-    "max_iter": 10000,
-    "check_termination": 5,  # these small problems converge in a few dozen iterations
-    "polishing": False,
-    "warm_starting": True,
-}
-
-
-def tolerances(tolerance: float | None) -> dict[str, float]:
-    return {} if tolerance is None else {"eps_abs": tolerance, "eps_rel": tolerance}
+INFINITY = 1e30  # DAQP's (and the problem's) "no bound"
+EQUALITY = 5  # DAQP's sense flag of a row that always holds with equality
 
 
 class DenseQP:
-    """min ½ zᵀPz + qᵀz s.t. l ≤ Az ≤ u, P dense, set up once and updated per sample.
+    """min ½ zᵀPz + qᵀz s.t. lower ≤ Az ≤ upper, P dense positive definite, set up once and
+    updated per sample.
 
-    The per-sample calls go to OSQP's extension object (`OSQP._solver`) rather than the
-    Python wrapper: the wrapper's `solve` builds a namespace of every info field and its
-    `update` looks constants up through importlib on every call, together about 20 µs
-    against 5 µs of solving here. The extension's methods are the ones the wrapper itself
-    calls (osqp 1.x); `tests/test_controllers.py` checks the two paths agree.
+    A's leading rows that are unit rows e_0, e_1, … are DAQP's simple bounds on z's first
+    entries; the rest are general rows, kept dense. A row whose bounds are equal at set-up
+    is an equality for good (its bounds may move, together). A solve that DAQP does not
+    finish goes to Clarabel (`_interior_point`).
     """
 
     def __init__(
-        self,
-        p: FloatArray,
-        a: sp.csc_matrix,
-        lower: FloatArray,
-        upper: FloatArray,
-        *,
-        polish: bool = False,
-        tolerance: float | None = None,
+        self, p: FloatArray, a: sp.spmatrix | FloatArray, lower: FloatArray, upper: FloatArray
     ) -> None:
         self.n = len(p)
-        # OSQP's infinity, as the wrapper would substitute: the hot path bypasses it.
-        infinity = osqp.constant("OSQP_INFTY")
-        self.lower = np.maximum(lower, -infinity)
-        self.upper = np.minimum(upper, infinity)
-        self.solver = osqp.OSQP()
-        # Polishing refines the point on its active set; OSQP 1.x prints a line to stdout
-        # whenever it finds none, so it stays off unless a problem asks for it.
-        self.solver.setup(
-            sp.triu(sp.csc_matrix(p), format="csc"),
-            np.zeros(self.n),
-            a,
-            self.lower,
-            self.upper,
-            **{**OSQP_SETTINGS, "polishing": polish, **tolerances(tolerance)},
+        self.p = np.ascontiguousarray(p, dtype=float)
+        dense = a.toarray() if sp.issparse(a) else np.asarray(a, dtype=float)
+        simple = 0  # leading unit rows: A[i] = e_i
+        while simple < min(len(dense), self.n) and _is_unit_row(dense[simple], simple):
+            simple += 1
+        self.simple = simple
+        # The general rows, row-major: a_index of `solve` counts into this array, flat.
+        self.general = np.ascontiguousarray(dense[simple:])
+        self.lower = np.maximum(np.asarray(lower, dtype=float), -INFINITY)
+        self.upper = np.minimum(np.asarray(upper, dtype=float), INFINITY)
+        sense = np.where(self.lower == self.upper, EQUALITY, 0).astype(np.intc)
+        self.model = daqp.Model()
+        flag, _ = self.model.setup(
+            self.p, np.zeros(self.n), self.general, self.upper, self.lower, sense
         )
-        self._ext = self.solver._solver
-        # Kept for the rare problem ADMM does not finish (see `_interior_point`).
-        self._p = sp.triu(sp.csc_matrix(p), format="csc")
-        self._a = sp.csc_matrix(a, copy=True)
+        if flag < 0:
+            raise ValueError(f"DAQP set-up failed ({flag}): P must be positive definite")
 
     def solve(
         self,
@@ -85,38 +71,41 @@ class DenseQP:
         upper: FloatArray | None = None,
         a_values: FloatArray | None = None,
         a_index: NDArray[np.int64] | None = None,
-        start: FloatArray | None = None,
     ) -> tuple[FloatArray, str]:
-        """Solve with a new q (and, if given, new bounds and matrix entries of A), from
-        the primal point `start` if given (the duals stay those of the last solve)."""
-        self._ext.update_data_vec(q=q, l=lower, u=upper)
+        """Solve with a new q (and, if given, new bounds and entries of the general rows,
+        `a_index` flat into `self.general`). The bounds must be full-length, contiguous,
+        already within ±INFINITY (`self.lower`/`self.upper` refilled in place qualify):
+        DAQP keeps a pointer to them, no copy is made."""
+        model = self.model
         if a_values is not None:
-            self._ext.update_data_mat(P_x=None, P_i=None, A_x=a_values, A_i=a_index)
-            self._a.data[a_index] = a_values
-        if start is not None:
-            self._ext.warm_start(start, None)
-        self._ext.solve()
-        status = str(self._ext.info.status)
-        if status == SOLVED:
-            return self._ext.solution.x, status
+            self.general.flat[a_index] = a_values
+            model.update(f=q, A=self.general, bupper=upper, blower=lower)
+        elif lower is not None or upper is not None:
+            model.update(f=q, bupper=upper, blower=lower)
+        else:
+            model.update(f=q)
+        z, _, flag, _ = model.solve()
+        if flag > 0:
+            return z, SOLVED
         return self._interior_point(
             q,
             self.lower if lower is None else lower,
             self.upper if upper is None else upper,
-            status,
+            f"daqp exit flag {flag}",
         )
 
     def _interior_point(
-        self, q: FloatArray, lower: FloatArray, upper: FloatArray, admm_status: str
+        self, q: FloatArray, lower: FloatArray, upper: FloatArray, daqp_status: str
     ) -> tuple[FloatArray, str]:
-        """The same problem by Clarabel, for the few that ADMM does not finish to its
-        tolerance within its iteration limit (a stiff terminal weight with tight bounds): an
-        interior-point method does not mind the conditioning, at about 1 ms a problem."""
-        infinity = osqp.constant("OSQP_INFTY")
+        """The same problem by Clarabel, for one the active-set method gives up on (cycling,
+        or a P too ill-conditioned for its factor): an interior-point method does not mind
+        the conditioning, at about 1 ms a problem. Its matrices are built here, not up front:
+        most controllers never need them."""
+        s = self.simple
+        a = sp.vstack([sp.eye(s, self.n, format="csc"), sp.csc_matrix(self.general)], format="csc")
         equal = lower == upper
-        above = ~equal & (upper < infinity)
-        below = ~equal & (lower > -infinity)
-        a = self._a
+        above = ~equal & (upper < INFINITY)
+        below = ~equal & (lower > -INFINITY)
         rows = sp.vstack([a[equal], a[above], -a[below]], format="csc")
         b = np.concatenate([upper[equal], upper[above], -lower[below]])
         cones = [
@@ -125,10 +114,15 @@ class DenseQP:
         ]
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        solution = clarabel.DefaultSolver(self._p, q, rows, b, cones, settings).solve()
+        p = sp.triu(sp.csc_matrix(self.p), format="csc")
+        solution = clarabel.DefaultSolver(p, q, rows, b, cones, settings).solve()
         status = str(solution.status)
         if status == "Solved":
             return np.asarray(solution.x), SOLVED
         if status == "AlmostSolved":
             return np.asarray(solution.x), f"{SOLVED} inaccurate"
-        return np.full(self.n, np.nan), f"{admm_status}; clarabel {status}"
+        return np.full(self.n, np.nan), f"{daqp_status}; clarabel {status}"
+
+
+def _is_unit_row(row: FloatArray, index: int) -> bool:
+    return row[index] == 1.0 and np.count_nonzero(row) == 1

@@ -28,7 +28,8 @@ stored iteration's, by the same argument between iterations). A proposal that is
 cheaper than the candidate (solver tolerance) is not taken at all.
 
 The states are eliminated (condensed form), z = [U, μ, s]; the terminal condition stays an
-equality row, where OSQP handles it well (as a stiff term of P it slows ADMM down badly).
+equality row, which the active-set solver (DAQP) meets exactly; the slack's stiff weight
+W lives in P.
 The terminal point is written relative to the best stored iteration's,
 Σ_l μ_l Y_l = Y_0 + Σ_l μ_l (Y_l − Y_0), which keeps the numbers small (ρ can be in the tens).
 """
@@ -143,14 +144,11 @@ class ILDMPCController(RobotController):
             )
         )
         first = n_u + n_l + 1
-        delta_idx = (
-            np.array(
-                [  # where Δ sits in a.data, row by row (CSC: rows ascending)
-                    a.indptr[n_u + col] + row for row in range(TERMINAL) for col in range(n_l)
-                ]
-            )
-            + 2
-        )  # each μ column holds its bound row and the Σ μ row first
+        # Where Δ sits in the QP's general rows (row-major, flat): the Σ μ row comes first,
+        # then the terminal rows; Δ's columns are the μ's.
+        delta_idx = np.array(
+            [(1 + row) * n_z + n_u + col for row in range(TERMINAL) for col in range(n_l)]
+        )
         lower = np.concatenate(
             [np.full(n_u, -self.u_max), np.zeros(n_l), [1.0], np.zeros(TERMINAL)]
         )
@@ -168,8 +166,7 @@ class ILDMPCController(RobotController):
         affine[n_u : n_u + 3, :3] = pred.F[3 * (n_h - 1) :]
         affine[n_u : n_u + 3, 3 : 3 + n_e] = pred.E[3 * (n_h - 1) :]
         affine[n_u + 3, -1] = 1.0
-        # Tighter than DMPC's: the stiff terminal weight turns residuals into input error.
-        qp = DenseQP(p, a, lower, upper, tolerance=1e-7)
+        qp = DenseQP(p, a, lower, upper)
         cand = np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)])
         return _Horizon(
             qp=qp,
@@ -228,7 +225,7 @@ class ILDMPCController(RobotController):
         np.negative(ct, out=h.terminal_lower)
         h.terminal_upper[:] = h.terminal_lower
         # Learning MPC's candidate as a point of this QP (μ = best iteration, s its slack):
-        # the solver starts from it, and its proposal is priced against it below.
+        # the solver's proposal is priced against it below.
         self._candidate_into(h.cand_u, k, n_h)
         slack = h.cand_slack
         np.dot(h.gt, h.cand_u, out=slack)
@@ -241,10 +238,9 @@ class ILDMPCController(RobotController):
                 upper=h.qp.upper,
                 a_values=delta.ravel(),
                 a_index=h.delta_idx,
-                start=cand,
             )
         else:  # a one-iteration safe set: Δ = 0 for ever, only vectors change
-            z, status = h.qp.solve(q, lower=h.qp.lower, upper=h.qp.upper, start=cand)
+            z, status = h.qp.solve(q, lower=h.qp.lower, upper=h.qp.upper)
         if not status.startswith(SOLVED):
             return RawSolution(np.zeros((n_h, 2)), status)
         # Cooperative step: move only part of the way from the candidate to the proposal.
