@@ -74,6 +74,7 @@ class ILDMPCController(RobotController):
         settings = scenario.controller
         self.safe_set = list(safe_set)
         self.offsets = offsets  # (T, 3) learned one-step error e(t)
+        self._flat_offsets = np.ascontiguousarray(offsets).ravel()
         self.epsilon = settings.input_regularisation
         self.penalty = settings.terminal_penalty
         self.step = settings.cooperation_step
@@ -155,36 +156,47 @@ class ILDMPCController(RobotController):
         upper = np.concatenate(
             [np.full(n_u, self.u_max), np.full(n_l, np.inf), [1.0], np.zeros(TERMINAL)]
         )
-        # The per-sample vectors are affine in v = [X(k), e(k … k+N−1), coupling residual
-        # of ρ(1 … N−1), input-free ρ(N)]: one product gives both q (inputs) and the
-        # input-free end point c, instead of a dozen small ones.
+        # Everything a sample changes is affine in v = [X(k), e(k … k+N−1), the coupling
+        # targets of ρ(1 … N−1), ρ(k)]: one product and one added row of constants (what
+        # depends on k alone: the safe set's cost-to-go and terminal point at k+N) give
+        # w = [q; −c], the linear cost and minus the input-free end point relative to the
+        # best stored terminal point, which is the terminal rows' right-hand side.
         n_e, n_r = 3 * n_h, n_h - 1
-        affine = np.zeros((n_u + TERMINAL, 3 + n_e + n_r + 1))
+        steps = np.arange(1, n_h + 1) * self.model.rho_rate
+        end_x = slice(3 * (n_h - 1), 3 * n_h)
+        affine = np.zeros((n_z + TERMINAL, 3 + n_e + n_r + 1))
         affine[:n_u, :3] = 2.0 * g1.T @ pred.F[stage]
         affine[:n_u, 3 : 3 + n_e] = 2.0 * g1.T @ pred.E[stage]
-        affine[:n_u, 3 + n_e : 3 + n_e + n_r] = 2.0 * l1.T
-        affine[n_u : n_u + 3, :3] = pred.F[3 * (n_h - 1) :]
-        affine[n_u : n_u + 3, 3 : 3 + n_e] = pred.E[3 * (n_h - 1) :]
-        affine[n_u + 3, -1] = 1.0
+        affine[:n_u, 3 + n_e : 3 + n_e + n_r] = -2.0 * l1.T
+        affine[:n_u, -1] = 2.0 * n_j * l1.T.sum(axis=1)
+        affine[n_z : n_z + 3, :3] = -pred.F[end_x]
+        affine[n_z : n_z + 3, 3 : 3 + n_e] = -pred.E[end_x]
+        affine[n_z + 3, -1] = -1.0
+        ends = np.arange(n_h, self.scenario.samples + 1)  # k + N for k = 0 … T − N
+        constants = np.zeros((len(ends), n_z + TERMINAL))
+        constants[:, :n_u] = 2.0 * n_j * (l1.T @ steps[:-1])
+        constants[:, n_u : n_u + n_l] = self.terminal_costs[:, ends].T
+        constants[:, n_z:] = self.best_point[ends]
+        constants[:, -1] -= steps[-1]
         qp = DenseQP(p, a, lower, upper)
         cand = np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)])
+        w = np.zeros(n_z + TERMINAL)
         return _Horizon(
             qp=qp,
             p=p,
             gt=gt,
             affine=affine,
-            rho_steps=np.arange(1, n_h + 1) * self.model.rho_rate,
-            first=first,
+            constants=constants,
             delta_idx=delta_idx,
-            q=np.zeros(n_z),
             cand=cand,
             n_u=n_u,
             n_l=n_l,
             offsets=slice(3, 3 + n_e),
-            residuals=slice(3 + n_e, 3 + n_e + n_r),
+            targets=slice(3 + n_e, 3 + n_e + n_r),
             v=np.zeros(affine.shape[1]),
-            w=np.zeros(affine.shape[0]),
-            ct=np.zeros(TERMINAL),
+            w=w,
+            q=w[:n_z],
+            minus_c=w[n_z:],
             terminal_lower=qp.lower[first:],
             terminal_upper=qp.upper[first:],
             cand_u=cand[:n_u],
@@ -200,37 +212,30 @@ class ILDMPCController(RobotController):
         rho: float,
         targets: FloatArray,
     ) -> RawSolution:
-        # A few dozen small array operations around a ~20 µs solve: each one is written
-        # into the horizon's own buffers (no temporaries, no concatenations), which keeps
-        # the Python around the solver below the solver's own time.
+        # Some twenty small array operations around a ~5 µs solve: each one writes into the
+        # horizon's own buffers (no temporaries, no concatenations), which keeps the Python
+        # around the solver near the solver's own time.
         h = problem
         n_u, n_l = h.n_u, h.n_l
-        end = k + n_h
         v = h.v
         v[:3] = x
-        v[h.offsets] = self.offsets[k:end].ravel()
-        residual = v[h.residuals]
-        np.multiply(h.rho_steps[:-1], self.n_coupling, out=residual)
-        residual += self.n_coupling * rho
-        residual -= targets[1:n_h]
-        v[-1] = rho + h.rho_steps[-1]
+        v[h.offsets] = self._flat_offsets[3 * k : 3 * (k + n_h)]
+        v[h.targets] = targets[1:n_h]
+        v[-1] = rho
         w = h.w
         np.dot(h.affine, v, out=w)
-        q, cand = h.q, h.cand
-        q[:n_u] = w[:n_u]
-        q[n_u : n_u + n_l] = self.terminal_costs[:, end]
-        # The input-free prediction's end, relative to the best stored terminal point.
-        ct = h.ct
-        np.subtract(w[n_u:], self.best_point[end], out=ct)
-        np.negative(ct, out=h.terminal_lower)
-        h.terminal_upper[:] = h.terminal_lower
+        w += h.constants[k]
+        q, cand, minus_c = h.q, h.cand, h.minus_c
+        h.terminal_lower[:] = minus_c
+        h.terminal_upper[:] = minus_c
         # Learning MPC's candidate as a point of this QP (μ = best iteration, s its slack):
         # the solver's proposal is priced against it below.
         self._candidate_into(h.cand_u, k, n_h)
         slack = h.cand_slack
         np.dot(h.gt, h.cand_u, out=slack)
-        slack += ct
+        slack -= minus_c
         if n_l > 1:
+            end = k + n_h
             delta = -self.spread[:, end, :].T  # (4, L), row by row as delta_idx
             z, status = h.qp.solve(
                 q,
@@ -255,7 +260,7 @@ class ILDMPCController(RobotController):
             z = np.add(cand, d, out=d) if self.step == 1.0 else cand + self.step * d
         # z satisfies the terminal rows (both points do, and they are linear), so its
         # slack entries are the terminal residual.
-        residual_end = float(np.abs(z[n_u + n_l :]).max())
+        residual_end = max(map(abs, z[n_u + n_l :].tolist()))  # 4 entries: no numpy call
         return RawSolution(z[:n_u].reshape(n_h, 2), status, residual_end)
 
 
@@ -266,20 +271,19 @@ class _Horizon:
     qp: DenseQP
     p: FloatArray  # the dense P, to price a candidate against the solver's proposal
     gt: FloatArray  # [X(k+N); ρ(k+N)] from the inputs
-    affine: FloatArray  # [q of the inputs; input-free end point] from the sample's data v
-    rho_steps: FloatArray  # t · rate, t = 1 … N
-    first: int  # first terminal row
+    affine: FloatArray  # [q; −c] from the sample's data v …
+    constants: FloatArray  # … plus row k of this, (T − N + 1, n_z + 4)
     delta_idx: NDArray[np.int64]
-    q: FloatArray  # the linear cost, refilled every sample
     cand: FloatArray  # the candidate point, refilled every sample (μ fixed at the best)
     n_u: int  # inputs: z = [U (n_u), μ (n_l), s (4)]
     n_l: int
     offsets: slice  # where the learned offsets sit in v
-    residuals: slice  # where the coupling residuals sit in v
-    # Buffers refilled every sample, and views of the solver's bounds and of `cand`.
+    targets: slice  # where the coupling targets sit in v
+    # Buffers refilled every sample, and views of them, of the solver's bounds and of `cand`.
     v: FloatArray
     w: FloatArray
-    ct: FloatArray
+    q: FloatArray  # w's first n_z entries: the linear cost
+    minus_c: FloatArray  # w's last 4: the terminal rows' right-hand side
     terminal_lower: FloatArray
     terminal_upper: FloatArray
     cand_u: FloatArray
