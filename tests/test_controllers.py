@@ -132,8 +132,6 @@ def _clarabel_qp(p, a, lower, upper, q):
 def test_dense_qp_agrees_with_an_interior_point_solver() -> None:
     """DAQP's active-set point against Clarabel's, with active bounds, equality rows and
     general rows whose entries change between solves (a safe set of several iterations)."""
-    import scipy.sparse as sp
-
     from ildmpc.controllers.condensed import DenseQP
 
     rng = np.random.default_rng(0)
@@ -144,7 +142,7 @@ def test_dense_qp_agrees_with_an_interior_point_solver() -> None:
     a = np.vstack([np.eye(5, n), general])  # bounds on z[:5], then three general rows
     lower = np.concatenate([np.full(5, -0.3), [1.0], [-np.inf, 0.2]])
     upper = np.concatenate([np.full(5, np.inf), [1.0], [0.5, 0.2]])
-    qp = DenseQP(p, sp.csc_matrix(a), lower, upper)
+    qp = DenseQP(p, a, lower, upper)
     assert qp.simple == 5 and qp.general.shape == (3, n)
     active = 0
     for _ in range(6):

@@ -32,8 +32,8 @@ EQUALITY = 5  # DAQP's sense flag of a row that always holds with equality
 
 
 class DenseQP:
-    """min ½ zᵀPz + qᵀz s.t. lower ≤ Az ≤ upper, P dense positive definite, set up once and
-    updated per sample.
+    """min ½ zᵀPz + qᵀz s.t. lower ≤ Az ≤ upper, P and A dense, P positive definite, set up
+    once and updated per sample.
 
     A's leading rows that are unit rows e_0, e_1, … are DAQP's simple bounds on z's first
     entries; the rest are general rows, kept dense. A row whose bounds are equal at set-up
@@ -41,12 +41,10 @@ class DenseQP:
     finish goes to Clarabel (`_interior_point`).
     """
 
-    def __init__(
-        self, p: FloatArray, a: sp.spmatrix | FloatArray, lower: FloatArray, upper: FloatArray
-    ) -> None:
+    def __init__(self, p: FloatArray, a: FloatArray, lower: FloatArray, upper: FloatArray) -> None:
         self.n = len(p)
         self.p = np.ascontiguousarray(p, dtype=float)
-        dense = a.toarray() if sp.issparse(a) else np.asarray(a, dtype=float)
+        dense = np.asarray(a, dtype=float)
         simple = 0  # leading unit rows: A[i] = e_i
         while simple < min(len(dense), self.n) and _is_unit_row(dense[simple], simple):
             simple += 1

@@ -9,7 +9,6 @@ on the nominal model, inputs bounded, no terminal constraint.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
 from ildmpc.controllers.condensed import DenseQP
@@ -42,7 +41,7 @@ class DMPCController(TraditionalCostController):
             + w * n_j * pred.L.T @ pred.L
         )
         box = np.full(2 * n_h, self.u_max)
-        return pred, DenseQP(hessian, sp.identity(2 * n_h, format="csc"), -box, box)
+        return pred, DenseQP(hessian, np.eye(2 * n_h), -box, box)
 
     def _solve(
         self,

@@ -40,7 +40,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from ildmpc.controllers.base import SOLVED, FloatArray, RawSolution, RobotController
@@ -131,19 +130,13 @@ class ILDMPCController(RobotController):
         p[:n_u, :n_u] = 2.0 * (g1.T @ g1 + n_j * l1.T @ l1 + self.epsilon * np.eye(n_u))
         p[n_u : n_u + n_l, n_u : n_u + n_l] = 2.0 * self.epsilon * np.eye(n_l)
         p[n_u + n_l :, n_u + n_l :] = 2.0 * self.penalty * np.eye(TERMINAL)
-        # Rows: U box, μ ≥ 0, Σ μ = 1, then gt U − Δ μ − s = −c (Δ refreshed every sample).
-        # Placeholders keep Δ's entries in the pattern; a one-iteration set has Δ = 0.
-        placeholder = np.ones((TERMINAL, n_l)) if n_l > 1 else np.zeros((TERMINAL, n_l))
-        terminal = np.hstack([gt, placeholder, -np.eye(TERMINAL)])
-        a = sp.csc_matrix(
-            np.vstack(
-                [
-                    np.hstack([np.eye(n_u + n_l), np.zeros((n_u + n_l, TERMINAL))]),
-                    np.concatenate([np.zeros(n_u), np.ones(n_l), np.zeros(TERMINAL)])[None, :],
-                    terminal,
-                ]
-            )
-        )
+        # Rows: U box, μ ≥ 0, Σ μ = 1, then gt U − Δ μ − s = −c (Δ written every sample;
+        # a one-iteration set has Δ = 0).
+        a = np.zeros((n_u + n_l + 1 + TERMINAL, n_z))
+        a[: n_u + n_l, : n_u + n_l] = np.eye(n_u + n_l)
+        a[n_u + n_l, n_u : n_u + n_l] = 1.0
+        a[n_u + n_l + 1 :, :n_u] = gt
+        a[n_u + n_l + 1 :, n_u + n_l :] = -np.eye(TERMINAL)
         first = n_u + n_l + 1
         # Where Δ sits in the QP's general rows (row-major, flat): the Σ μ row comes first,
         # then the terminal rows; Δ's columns are the μ's.
