@@ -8,6 +8,8 @@ on the nominal model, inputs bounded, no terminal constraint.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ildmpc.controllers.base import FloatArray, RawSolution, RobotController
@@ -32,7 +34,7 @@ class TraditionalCostController(RobotController):
 class DMPCController(TraditionalCostController):
     name = "dmpc"
 
-    def _build(self, n_h: int) -> tuple[Prediction, DenseQP]:
+    def _build(self, n_h: int) -> _Horizon:
         pred = Prediction.build(self.model, n_h)
         s, w, n_j = self.state_weight, self.coupling_weight, self.n_coupling
         hessian = 2.0 * (
@@ -41,23 +43,48 @@ class DMPCController(TraditionalCostController):
             + w * n_j * pred.L.T @ pred.L
         )
         box = np.full(2 * n_h, self.u_max)
-        return pred, DenseQP(hessian, np.eye(2 * n_h), -box, box)
+        # q = 2s Gᵀ F X(k) + 2w Lᵀ (n_j (ρ(k) + t·rate) − targets(k+1 … k+N)) is affine in
+        # v = [X(k), targets, ρ(k)]: one product and a constant.
+        steps = np.arange(1, n_h + 1) * self.model.rho_rate
+        affine = np.hstack(
+            [
+                2.0 * s * pred.G.T @ pred.F,
+                -2.0 * w * pred.L.T,
+                2.0 * w * n_j * pred.L.T.sum(axis=1)[:, None],
+            ]
+        )
+        return _Horizon(
+            DenseQP(hessian, np.eye(2 * n_h), -box, box),
+            affine,
+            2.0 * w * n_j * pred.L.T @ steps,
+            np.zeros(affine.shape[1]),
+            np.zeros(2 * n_h),
+        )
 
     def _solve(
         self,
-        problem: tuple[Prediction, DenseQP],
+        problem: _Horizon,
         k: int,
         n_h: int,
         x: FloatArray,
         rho: float,
         targets: FloatArray,
     ) -> RawSolution:
-        pred, qp = problem
-        free_x = pred.F @ x
-        free_rho = rho + np.arange(1, n_h + 1) * self.model.rho_rate
-        n_j = self.n_coupling
-        q = 2.0 * self.state_weight * pred.G.T @ free_x + 2.0 * self.coupling_weight * (
-            pred.L.T @ (n_j * free_rho - targets[1:])
-        )
-        z, status = qp.solve(q)
+        h = problem
+        v, q = h.v, h.q
+        v[:3] = x
+        v[3:-1] = targets[1:]
+        v[-1] = rho
+        np.dot(h.affine, v, out=q)
+        q += h.constant
+        z, status = h.qp.solve(q)
         return RawSolution(z.reshape(n_h, 2), status)
+
+
+@dataclass(frozen=True)
+class _Horizon:
+    qp: DenseQP
+    affine: FloatArray  # q from v = [X(k), targets(k+1 … k+N), ρ(k)] …
+    constant: FloatArray  # … plus this
+    v: FloatArray  # buffers refilled every sample
+    q: FloatArray
