@@ -18,8 +18,9 @@ information, (ρ_j − ρ_i − ρ_ji^r)². ε‖μ‖² is not in that docstrin
 controller's P. Â, B̂, e, the safe set and its cost-to-go come from the same
 `RobotLearner.learn()` that `make_controller` calls. The decision is then the controller's:
 from Learning MPC's candidate move `cooperation_step` of the way to the QP's solution, not
-at all if the solution costs more. Solved with OSQP through cvxpy (our controller's
-tolerances, polishing, warm start) and with Clarabel through cvxpy (its defaults).
+at all if the solution costs more. Solved with OSQP through cvxpy (the tolerances our
+controller had with OSQP, 1e-6, polishing, warm start) and with Clarabel through cvxpy (its
+defaults).
 
 RMPC (`CvxpyRMPC`), a check on the baseline: the min-max problem of
 `ildmpc/controllers/rmpc.py` in the sparse form, one state trajectory per vertex,

@@ -6,8 +6,8 @@ import math
 from typing import Any
 
 LEGEND = {
-    "dmpc": "DMPC, condensed QP, OSQP (ours)",
-    "ildmpc": "ILDMPC, condensed QP, OSQP (ours)",
+    "dmpc": "DMPC, condensed QP, DAQP (ours)",
+    "ildmpc": "ILDMPC, condensed QP, DAQP (ours)",
     "rmpc": "RMPC, condensed SOCP, Clarabel (ours)",
     "cvxpy-osqp": "ILDMPC in cvxpy (sparse X, ρ, U, μ, s), OSQP",
     "cvxpy-clarabel": "ILDMPC in cvxpy (sparse), Clarabel",

@@ -170,7 +170,8 @@ def machine() -> dict[str, Any]:
         "platform": platform.platform(),
         "python": platform.python_version(),
         "versions": {
-            p: _version(p) for p in ("numpy", "scipy", "osqp", "clarabel", "cvxpy", "ildmpc")
+            p: _version(p)
+            for p in ("numpy", "scipy", "daqp", "osqp", "clarabel", "cvxpy", "ildmpc")
         },
         "threads_env": {
             k: os.environ[k]

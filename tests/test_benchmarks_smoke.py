@@ -61,11 +61,12 @@ def test_cvxpy_peers_give_our_first_input(workload: Workload) -> None:
     summary = summarise(run_interleaved(workload, names, max_samples=3))
     for key in ("cvxpy-clarabel vs ildmpc", "cvxpy-rmpc-clarabel vs rmpc"):
         assert summary["agreement"][key]["compared"] == 3 * workload.scenario.n, key
-    # ILDMPC: our OSQP stops at 1e-6 residuals without polishing, which with the 1e6 slack
-    # weight leaves up to ~1e-3 in u (1e-7 at tight tolerances); a different problem (no
-    # cooperative terms, or no cooperative step) differs by 5e-3 in the median, 0.3 at most.
+    # ILDMPC: our active-set solver's point is the QP's exact minimiser, Clarabel's is within
+    # its default tolerances (1e-8): ~1e-7 in u at most (it was ~1e-5 with OSQP's ADMM); a
+    # different problem (no cooperative terms, or no cooperative step) differs by 5e-3 in the
+    # median, 0.3 at most.
     ildmpc = summary["agreement"]["cvxpy-clarabel vs ildmpc"]
-    assert ildmpc["median_abs_du"] < 1e-5 and ildmpc["max_abs_du"] < 1e-2, ildmpc
+    assert ildmpc["median_abs_du"] < 1e-6 and ildmpc["max_abs_du"] < 1e-4, ildmpc
     # RMPC: both sides are Clarabel at its default tolerances.
     rmpc = summary["agreement"]["cvxpy-rmpc-clarabel vs rmpc"]
     assert rmpc["max_abs_du"] < 1e-4, rmpc
