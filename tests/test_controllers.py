@@ -166,6 +166,16 @@ def test_dense_qp_agrees_with_an_interior_point_solver() -> None:
         assert fallback_status == "solved"
         np.testing.assert_allclose(fallback, reference, atol=1e-5)
     assert active > 0  # the bounds did bind somewhere: the test exercises the active set
+    # An infeasible problem (z ≤ 0 and z₁ + z₂ = 1): neither solver claims a point, and
+    # nothing raises.
+    impossible = DenseQP(
+        np.eye(2),
+        np.vstack([np.eye(2), np.ones((1, 2))]),
+        np.array([-np.inf, -np.inf, 1.0]),
+        np.array([0.0, 0.0, 1.0]),
+    )
+    z, status = impossible.solve(np.zeros(2))
+    assert not status.startswith("solved") and "daqp" in status and np.all(np.isnan(z))
 
 
 def test_rmpc_sparse_and_condensed_forms_agree() -> None:

@@ -77,14 +77,15 @@ class DenseQP:
         model = self.model
         if a_values is not None:
             self.general.flat[a_index] = a_values
-            model.update(f=q, A=self.general, bupper=upper, blower=lower)
+            flag = model.update(f=q, A=self.general, bupper=upper, blower=lower)
         elif lower is not None or upper is not None:
-            model.update(f=q, bupper=upper, blower=lower)
+            flag = model.update(f=q, bupper=upper, blower=lower)
         else:
-            model.update(f=q)
-        z, _, flag, _ = model.solve()
-        if flag > 0:
-            return z, SOLVED
+            flag = model.update(f=q)
+        if flag >= 0:  # an update DAQP refused would leave the last problem's data in place
+            z, _, flag, _ = model.solve()
+            if flag > 0:
+                return z, SOLVED
         return self._interior_point(
             q,
             self.lower if lower is None else lower,
