@@ -1,6 +1,6 @@
 """A start-up server for the fleet's children: import once, fork a process per child.
 
-Every agent and the plant import numpy, scipy, OSQP and Zenoh: 0.3–0.6 s of CPU each,
+Every agent and the plant import numpy, scipy, the QP solvers and Zenoh: 0.3–0.6 s of CPU each,
 which on two cores made start-up grow by about that per robot. `launch` therefore starts
 one zygote (`python -m fleetlink.zygote MODULE…`, a fresh interpreter like every child
 was), which imports the children's modules and then forks one process per request. The

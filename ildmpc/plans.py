@@ -45,7 +45,8 @@ def predict(plan: NeighbourPlan, k: int, length: int) -> FloatArray:
     return plan.rho[inside] + beyond * plan.rate
 
 
-# Slack for a solver's constraint tolerance (OSQP's are ~1e-3): only gross violations count.
+# Slack for a solver's constraint tolerance (an inaccurate solve, a Clarabel fallback):
+# only gross violations count.
 REACH_SLACK = 1e-2
 
 
