@@ -177,6 +177,9 @@ class Agent:
         elif tag == "plan":
             self._on_plan(event[1], event[2], event[3])
         elif tag == RADIO_STATE:  # a copy from the relay, with the plant's relay tag
+            if self.trace is not None and len(event) > 4:
+                self._traced_state(event[1], event[2], event[4], event[3])
+                return
             self._on_state(event[1], event[2], event[3])
         elif tag == RADIO_PLAN:
             self._on_plan(event[1], event[2], event[3], event[4])
@@ -225,12 +228,17 @@ class Agent:
         if msg.q == self.q:
             self.own.observe(msg.k, msg.x, msg.rho)
 
-    def _traced_state(self, key: str, payload: bytes, arrived_ns: int) -> None:
+    def _traced_state(
+        self, key: str, payload: bytes, arrived_ns: int, relay: bytes | None = None
+    ) -> None:
         assert self.trace is not None
         dequeued = time.monotonic_ns()
-        self._on_state(key, payload)
+        before = self.state_seen
+        self._on_state(key, payload, relay)
         s = self.state
-        if s is not None and s.q == self.q:
+        # Any state accepted, also one of the next iteration that came before its start
+        # (the plant starts on the same start message): the wait for it is on the path.
+        if s is not None and self.state_seen != before:
             mark, i = self.trace.mark, self.robot
             mark("state_cb", i, s.q, s.k, arrived_ns)
             mark("state_deq", i, s.q, s.k, dequeued)
@@ -245,6 +253,8 @@ class Agent:
             self.rejections.add(key, exc)
             return
         self.tick, self.tick_seen = msg, (msg.q, msg.k)
+        if self.trace is not None:
+            self.trace.mark("tick_ok", self.robot, msg.q, msg.k)
 
     def _on_plan(self, j: int, key: str, payload: bytes, relay: bytes | None = None) -> None:
         try:
@@ -548,7 +558,10 @@ class Agent:
         # The command first: the plant waits for every command of k before it steps; the
         # plan is needed only at k + 1, and travels while the plant steps.
         self.cmd_pub.put(cmd)
-        self.plan_pub.put(encode_plan(self.robot, self.q, k, decision.rho_plan, x))
+        plan = encode_plan(self.robot, self.q, k, decision.rho_plan, x)
+        if trace is not None:
+            trace.mark("plan_put", self.robot, self.q, k)
+        self.plan_pub.put(plan)
         self.next_k = k + 1
         self.busy_s += time.perf_counter() - t0
         self.solve_s += solve_ms / 1e3

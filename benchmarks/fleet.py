@@ -13,8 +13,10 @@ In one run, on this machine, with its load average before and after:
    for its neighbours' plans, its solve, encoding its command (and, before the plan moved
    after the command, publishing its plan), the command's delivery, the plant's queue hop
    and decode, the plant's step until the states of k+1 go out. The segments add up to the
-   sample period exactly; p50/p99 of each. Then the same with `--relay`, for the relay's
-   slot close;
+   sample period exactly; p50/p99 of each. Then the same with `--relay`: its path takes
+   the relay's copy of the state and the agent's tick, and runs through the robot whose
+   later message of command and plan reached the plant last (the slot closes once every
+   command and plan is in), then the relay's slot close;
 3. **launch vs simulate** at defaults (`--robots 5`, the scenario's 10 learning iterations
    after its initial runs), untraced: both `wall_s`, their ratio, the lockstep sample
    p50/p99 (summary.json: first state of k → every state of k+1 at the orchestrator) and
@@ -55,7 +57,8 @@ from fleetlink.trace import ENV, read_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# The critical path of one sample, mark to mark (fleetlink/trace.py).
+# The critical path of one sample, mark to mark (fleetlink/trace.py): through the robot
+# whose command reached the plant last, the one the plant's step waited for.
 SEGMENTS = (
     ("state delivery", "states_out", "state_cb"),
     ("agent queue hop", "state_cb", "state_deq"),
@@ -67,6 +70,28 @@ SEGMENTS = (
     ("plant queue hop, decode and authentication", "cmd_cb", "cmd_ok"),
     ("plant's step and state encode", "cmd_ok", "states_out+1"),
 )
+# With the radio relay the plant closes a slot once every command *and* every plan of it is
+# in, so the path runs through the robot whose later message of the two reached the plant
+# last: `last_cb`/`last_ok` are that message's marks, its command's or its plan's (an agent
+# puts its command first, but at the plant the plan's callback often runs first). The
+# agent's state is the relay's copy, and it decides on its tick (sent after the states).
+RELAY_SEGMENTS = (
+    ("state delivery (plant's states, relay's copies)", "states_out", "state_cb"),
+    ("agent queue hop", "state_cb", "state_deq"),
+    ("state decode and authentication", "state_deq", "state_ok"),
+    ("the tick (delivery, queue hop, decode)", "state_ok", "tick_ok"),
+    ("waiting for neighbours' plans", "tick_ok", "solve_begin"),
+    ("solve", "solve_begin", "solve_end"),
+    ("command encode", "solve_end", "cmd_put"),
+    ("command put and plan encode", "cmd_put", "plan_put"),
+    ("delivery of the later of command and plan", "plan_put", "last_cb"),
+    ("plant queue hop, decode and authentication", "last_cb", "last_ok"),
+    ("the relay's slot close", "last_ok", "relay_end"),
+    ("plant's step and state encode", "relay_end", "states_out+1"),
+)
+# The messages of a robot the plant waits for, as (callback mark, accepted mark).
+LOCKSTEP_MESSAGES = (("cmd_cb", "cmd_ok"),)
+RELAY_MESSAGES = (("cmd_cb", "cmd_ok"), ("plan_cb", "plan_ok"))
 
 
 def stats(values: list[float]) -> dict[str, float]:
@@ -98,45 +123,90 @@ def summary(out: Path) -> dict[str, Any]:
     return json.loads((out / "summary.json").read_text())
 
 
-def breakdown(records: list[tuple[str, int, int, int, int]], n: int) -> dict[str, Any]:
-    """Per sample, the segments of the path through the robot whose command came last."""
+Records = list[tuple[str, int, int, int, int]]
+
+
+def breakdown(
+    records: Records,
+    n: int,
+    segments: tuple[tuple[str, str, str], ...] = SEGMENTS,
+    messages: tuple[tuple[str, str], ...] = LOCKSTEP_MESSAGES,
+) -> dict[str, Any]:
+    """Per sample, the segments of the path through the robot whose last message the plant
+    waited for (of `messages`) was the last one in. A sample counts once every robot's
+    messages and every mark of that path are there (a slot the deadline closed does not)."""
     at: dict[tuple[str, int, int, int], int] = {}
     for name, robot, q, k, t in records:
         at.setdefault((name, robot, q, k), t)  # the first mark of a kind counts
     samples = sorted({(q, k) for name, _, q, k, _ in records if name == "states_out"})
-    segments: dict[str, list[float]] = defaultdict(list)
+    by_segment: dict[str, list[float]] = defaultdict(list)
     periods: list[float] = []
+    incomplete = 0
+    closed_by: dict[str, int] = defaultdict(int)  # the kind of the sample's last message
     for q, k in samples:
         nxt = at.get(("states_out", -1, q, k + 1))
-        oks = [(at[("cmd_ok", i, q, k)], i) for i in range(n) if ("cmd_ok", i, q, k) in at]
-        if nxt is None or len(oks) < n:
+        if nxt is None:
+            continue  # the iteration's last state: no sample follows
+        # Per robot, its last message in: (accepted at, robot, its marks).
+        lasts = [
+            max((at[(ok, i, q, k)], i, (cb, ok)) for cb, ok in messages)
+            for i in range(n)
+            if all((ok, i, q, k) in at for _, ok in messages)
+        ]
+        if len(lasts) < n:
+            incomplete += 1
             continue
-        last = max(oks)[1]
+        _, last, (last_cb, last_ok) = max(lasts)
 
-        def t(mark: str, q: int = q, k: int = k, last: int = last) -> int | None:
+        def t(
+            mark: str,
+            q: int = q,
+            k: int = k,
+            last: int = last,
+            kind: tuple[str, str] = (last_cb, last_ok),
+        ) -> int | None:
             if mark == "states_out":
                 return at.get(("states_out", -1, q, k))
             if mark == "states_out+1":
                 return at.get(("states_out", -1, q, k + 1))
+            if mark.startswith("relay_"):
+                return at.get((mark, -1, q, k))
+            mark = {"last_cb": kind[0], "last_ok": kind[1]}.get(mark, mark)
             return at.get((mark, last, q, k))
 
-        marks = {m: t(m) for seg in SEGMENTS for m in seg[1:]}
+        marks = {m: t(m) for seg in segments for m in seg[1:]}
         if any(v is None for v in marks.values()):
+            incomplete += 1
             continue
-        for name, a, b in SEGMENTS:
-            segments[name].append((marks[b] - marks[a]) / 1e6)
+        closed_by[last_ok] += 1
+        for name, a, b in segments:
+            by_segment[name].append((marks[b] - marks[a]) / 1e6)
         periods.append((nxt - at[("states_out", -1, q, k)]) / 1e6)
     return {
         "samples": len(periods),
+        "incomplete": incomplete,  # samples with a message or a mark of the path missing
+        "closed_by": dict(closed_by),  # samples whose last message was of this kind
         "period_ms": stats(periods),
-        "segments_ms": {name: stats(segments[name]) for name, _, _ in SEGMENTS},
+        "segments_ms": {name: stats(by_segment[name]) for name, _, _ in segments},
     }
 
 
-def relay_close(records: list[tuple[str, int, int, int, int]]) -> dict[str, float]:
+def relay_close(records: Records) -> dict[str, float]:
     begin = {(q, k): t for name, _, q, k, t in records if name == "relay_begin"}
     ends = [(t - begin[(q, k)]) / 1e6 for n, _, q, k, t in records if n == "relay_end"]
     return stats(ends)
+
+
+def command_delivery(records: Records) -> dict[str, float]:
+    """cmd_put → cmd_cb of every robot and sample: with the relay, off the sample's path."""
+    put = {(i, q, k): t for name, i, q, k, t in records if name == "cmd_put"}
+    return stats(
+        [
+            (t - put[(i, q, k)]) / 1e6
+            for n, i, q, k, t in records
+            if n == "cmd_cb" and (i, q, k) in put
+        ]
+    )
 
 
 def traced_run(tree: Path, tmp: Path, name: str, n: int, extra: list[str]) -> dict[str, Any]:
@@ -145,10 +215,13 @@ def traced_run(tree: Path, tmp: Path, name: str, n: int, extra: list[str]) -> di
     orchestrator(tree, *argv, env={ENV: str(traces)})
     records = read_traces(traces)
     s = summary(out)
-    result = breakdown(records, n)
-    result["summary_sample_ms"] = {"p50": s["sample_ms_p50"], "p99": s["sample_ms_p99"]}
     if "--relay" in extra:
+        result = breakdown(records, n, RELAY_SEGMENTS, RELAY_MESSAGES)
         result["relay_close_ms"] = relay_close(records)
+        result["command_delivery_ms"] = command_delivery(records)
+    else:
+        result = breakdown(records, n)
+    result["summary_sample_ms"] = {"p50": s["sample_ms_p50"], "p99": s["sample_ms_p99"]}
     return result
 
 
@@ -476,10 +549,20 @@ def markdown(result: dict[str, Any]) -> str:
             f"| **sample period (plant's states out → out)** | {p['p50']:.3f} | {p['p99']:.3f} |"
         )
         if "relay_close_ms" in b:
-            r = b["relay_close_ms"]
-            lines.append(
-                f"| (the relay's slot close, within the step) | {r['p50']:.3f} | {r['p99']:.3f} |"
-            )
+            r, c = b["relay_close_ms"], b["command_delivery_ms"]
+            lines += [
+                f"| (the relay's close alone: relay_begin → relay_end) | {r['p50']:.3f} | "
+                f"{r['p99']:.3f} |",
+                f"| (command delivery, every robot, off the path) | {c['p50']:.3f} | "
+                f"{c['p99']:.3f} |",
+                "",
+                "The slot closes once every command and every plan of it is in: the path runs "
+                "through the robot whose later message of the two came last — a command in "
+                f"{b['closed_by'].get('cmd_ok', 0)} samples, a plan in "
+                f"{b['closed_by'].get('plan_ok', 0)}.",
+            ]
+        if b.get("incomplete"):
+            lines += ["", f"Samples left out for a missing mark: {b['incomplete']}."]
         lines.append("")
     d = result["defaults"]
     lines += [

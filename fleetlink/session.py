@@ -239,8 +239,18 @@ class EventQueue:
 
     def relay_handler(self, tag: str, *extra: Any) -> Callable[[zenoh.Sample], None]:
         """A subscriber callback for the radio relay's copies: enqueue (tag, *extra, key,
-        payload bytes, the attachment's bytes or None — the plant's relay tag)."""
+        payload bytes, the attachment's bytes or None — the plant's relay tag), and when
+        stamped the callback's monotonic time in ns after them."""
         put = self._q.put
+        if self.stamped:
+            now = time.monotonic_ns
+
+            def on_stamped(sample: zenoh.Sample) -> None:
+                attachment = sample.attachment
+                relay = None if attachment is None else attachment.to_bytes()
+                put((tag, *extra, str(sample.key_expr), sample.payload.to_bytes(), relay, now()))
+
+            return on_stamped
 
         def on_sample(sample: zenoh.Sample) -> None:
             attachment = sample.attachment

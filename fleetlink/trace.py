@@ -8,9 +8,12 @@ process has no Trace (None) and each mark point costs one `is not None` test.
 
 Marks: the plant's `states_out` (before its first state put of
 sample k), `cmd_cb` (a command's callback ran), `cmd_ok` (decoded and authenticated),
-`step` (the step starts), `relay_begin`/`relay_end` (the radio relay's slot close); an
-agent's `state_cb`, `state_deq` (its main thread took the event), `state_ok`, `solve_begin`
-(its plans are in), `solve_end`, `cmd_put`.
+`step` (the step starts); with the radio relay also `plan_cb`/`plan_ok` (a plan of the
+open slot), `relay_begin`/`relay_end` (the slot close). An agent's `state_cb`, `state_deq`
+(its main thread took the event), `state_ok` — of the plant's state, or with the relay of
+its radio copy — then with the relay `tick_ok` (its tick accepted), `solve_begin` (its
+plans are in), `solve_end`, `cmd_put` (before the command's put), `plan_put` (before the
+plan's).
 """
 
 from __future__ import annotations

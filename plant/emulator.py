@@ -162,7 +162,7 @@ class PlantEmulator:
         if tag == "cmd":
             self._on_cmd(event[1], event[2], event[3] if len(event) > 3 else None)
         elif tag == "plan":
-            self._on_plan(event[1], event[2])
+            self._on_plan(event[1], event[2], event[3] if len(event) > 3 else None)
         elif tag == "control":
             self._on_control(event[1], event[2])
         elif tag == "alive" and not event[2]:
@@ -218,7 +218,7 @@ class PlantEmulator:
         self.relay.command(robot, msg.k, msg.u, self._now())
         self._close_if_complete()
 
-    def _on_plan(self, key: str, payload: bytes) -> None:
+    def _on_plan(self, key: str, payload: bytes, arrived_ns: int | None = None) -> None:
         robot = None
         try:
             robot = self.keys.robot_of(key, self.n)
@@ -239,6 +239,9 @@ class PlantEmulator:
         self.relay.plan(robot, msg.k, msg.initial, payload, self._now())
         if self.active and msg.order == (self.q, self.k if self.k >= 0 else -1):
             self.plan_got[robot] = True
+            if self.trace is not None and arrived_ns is not None:
+                self.trace.mark("plan_cb", robot, self.q, self.k, arrived_ns)
+                self.trace.mark("plan_ok", robot, self.q, self.k)
             self._close_if_complete()
 
     # ------------------------------------------------------------------ stepping
