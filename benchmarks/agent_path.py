@@ -90,69 +90,71 @@ def _lockstep(reps: int) -> dict[str, float]:
     ):
         conf.insert_json5(key, value)
     totals, decides = [], []
-    with zenoh.open(conf) as session:
-        for _ in range(reps):
-            fleet = []
-            for i in range(n):
-                wire._process_auth = auths[i]  # each agent with its own credentials
-                a = agent_module.Agent(
-                    scenario, i, keys, session, plan_timeout=5.0, memory_timeout=1.0
-                )
-                a.cmd_pub, a.plan_pub = _Capture(), _Capture()  # type: ignore[assignment]
-                for it in reference.iterations[:q]:
-                    a.learner.remember_iteration(it)
-                a.handle(("control", keys.control, start))
-                fleet.append(a)
-
-            def deliver_plans(fleet: list[agent_module.Agent]) -> None:
-                for j, sender in enumerate(fleet):
-                    for payload in sender.plan_pub.out:  # type: ignore[attr-defined]
-                        for i in receivers[j]:
-                            wire._process_auth = auths[i]
-                            fleet[i].handle(("plan", j, keys.plan(j), payload))
-                            fleet[i].step()
-                    sender.plan_pub.out.clear()  # type: ignore[attr-defined]
-
-            deliver_plans(fleet)
-            plant = Plant(scenario)
-            plant.reset()
-            trajectories = [RobotTrajectory.empty(samples) for _ in range(n)]
-            applied = np.zeros((n, 2))
-            busy, decide_ns[0] = 0, 0
-            for k in range(samples):
-                states = [
-                    wire.encode_state(
-                        i, q, k, plant.x[i], plant.rho[i], applied[i], auth=plant_auth
+    try:
+        with zenoh.open(conf) as session:
+            for _ in range(reps):
+                fleet = []
+                for i in range(n):
+                    wire._process_auth = auths[i]  # each agent with its own credentials
+                    a = agent_module.Agent(
+                        scenario, i, keys, session, plan_timeout=5.0, memory_timeout=1.0
                     )
-                    for i in range(n)
-                ]
-                for i, tr in enumerate(trajectories):
-                    tr.x[k], tr.rho[k] = plant.x[i], plant.rho[i]
-                t0 = time.thread_time_ns()
-                for i, a in enumerate(fleet):
-                    wire._process_auth = auths[i]
-                    a.handle(("state", keys.state(i), states[i]))
-                    a.step()
+                    a.cmd_pub, a.plan_pub = _Capture(), _Capture()  # type: ignore[assignment]
+                    for it in reference.iterations[:q]:
+                        a.learner.remember_iteration(it)
+                    a.handle(("control", keys.control, start))
+                    fleet.append(a)
+
+                def deliver_plans(fleet: list[agent_module.Agent]) -> None:
+                    for j, sender in enumerate(fleet):
+                        for payload in sender.plan_pub.out:  # type: ignore[attr-defined]
+                            for i in receivers[j]:
+                                wire._process_auth = auths[i]
+                                fleet[i].handle(("plan", j, keys.plan(j), payload))
+                                fleet[i].step()
+                        sender.plan_pub.out.clear()  # type: ignore[attr-defined]
+
                 deliver_plans(fleet)
-                busy += time.thread_time_ns() - t0
+                plant = Plant(scenario)
+                plant.reset()
+                trajectories = [RobotTrajectory.empty(samples) for _ in range(n)]
                 applied = np.zeros((n, 2))
-                for i, a in enumerate(fleet):
-                    (payload,) = a.cmd_pub.out  # type: ignore[attr-defined]
-                    a.cmd_pub.out.clear()  # type: ignore[attr-defined]
-                    applied[i] = trajectories[i].u[k] = wire.decode_cmd(
-                        payload, i, limits, auth=plant_auth
-                    ).u
-                plant.step(k, applied)
-            for i, tr in enumerate(trajectories):
-                tr.x[samples], tr.rho[samples] = plant.x[i], plant.rho[i]
-            it = Iteration(q, target.kind, target.controller, trajectories, params=spec.params)
-            it.evaluate(scenario)
-            if it.phi != target.phi:
-                raise SystemExit(f"Φ {it.phi!r} in lockstep, {target.phi!r} in simulate")
-            totals.append(busy / 1e3 / (samples * n))
-            decides.append(decide_ns[0] / 1e3 / (samples * n))
-    wire._process_auth = None
-    agent_module.decide = decide  # type: ignore[attr-defined]
+                busy, decide_ns[0] = 0, 0
+                for k in range(samples):
+                    states = [
+                        wire.encode_state(
+                            i, q, k, plant.x[i], plant.rho[i], applied[i], auth=plant_auth
+                        )
+                        for i in range(n)
+                    ]
+                    for i, tr in enumerate(trajectories):
+                        tr.x[k], tr.rho[k] = plant.x[i], plant.rho[i]
+                    t0 = time.thread_time_ns()
+                    for i, a in enumerate(fleet):
+                        wire._process_auth = auths[i]
+                        a.handle(("state", keys.state(i), states[i]))
+                        a.step()
+                    deliver_plans(fleet)
+                    busy += time.thread_time_ns() - t0
+                    applied = np.zeros((n, 2))
+                    for i, a in enumerate(fleet):
+                        (payload,) = a.cmd_pub.out  # type: ignore[attr-defined]
+                        a.cmd_pub.out.clear()  # type: ignore[attr-defined]
+                        applied[i] = trajectories[i].u[k] = wire.decode_cmd(
+                            payload, i, limits, auth=plant_auth
+                        ).u
+                    plant.step(k, applied)
+                for i, tr in enumerate(trajectories):
+                    tr.x[samples], tr.rho[samples] = plant.x[i], plant.rho[i]
+                it = Iteration(q, target.kind, target.controller, trajectories, params=spec.params)
+                it.evaluate(scenario)
+                if it.phi != target.phi:
+                    raise SystemExit(f"Φ {it.phi!r} in lockstep, {target.phi!r} in simulate")
+                totals.append(busy / 1e3 / (samples * n))
+                decides.append(decide_ns[0] / 1e3 / (samples * n))
+    finally:  # restored also when the run fails: the caller may be a test process
+        wire._process_auth = None
+        agent_module.decide = decide  # type: ignore[attr-defined]
     rest = [t - d for t, d in zip(totals, decides, strict=True)]
     return {
         "phi": target.phi,

@@ -151,10 +151,10 @@ def run(args: argparse.Namespace) -> int:
             on_ildmpc=learning_store.save_iteration,
             on_rmpc=rmpc_store.save_iteration,
         )
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "compare.json", result)  # atomic, strict JSON
-    write_summary(out, summarise(runs[0], "simulate"))
-    write_summary(baseline, summarise(runs[1], "simulate"))
+        # Inside the lock: nobody else writes this directory until its files are complete.
+        write_json(out / "compare.json", result)  # atomic, strict JSON
+        write_summary(out, summarise(runs[0], "simulate"))
+        write_summary(baseline, summarise(runs[1], "simulate"))
     console = Console()
     console.print(table(result, scenario.n))
     console.print(

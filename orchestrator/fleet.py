@@ -99,7 +99,10 @@ _CHILD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 _ZYGOTE_PRELOAD = ("agents.agent", "plant.emulator", "scipy.optimize")
 _MAINS = {"agents": "agents.agent", "plant": "plant.emulator"}
 
-_MEMORY_REPLIES = 3  # per robot, the newest memory replies kept encoded
+# The encoded memory replies kept, oldest evicted first: bounded in bytes, not count (a
+# 1,000-robot run of 10,000 samples has ~0.7 MB replies); an iteration's worth of 5 robots
+# of 200 samples is ~70 kB.
+_MEMORY_REPLY_BYTES = 64 << 20
 
 # A child's life: started, then up (the plant: its token; an agent: it joined), then gone.
 STARTING, UP, GONE = "starting", "up", "gone"
@@ -312,6 +315,7 @@ class Fleet:
         self.events = EventQueue()
         self._pending: deque[tuple[Any, ...]] = deque()  # the rest of a drain's batch
         self._memory_replies: OrderedDict[tuple[int, int], bytes] = OrderedDict()  # (i, q)
+        self._memory_reply_bytes = 0  # the sum of their lengths
         self.rejections = Rejections("orchestrator", log)
         self.children: list[Child] = []  # the current process of each role
         self.retired: list[Child] = []  # processes replaced by a restart
@@ -692,8 +696,10 @@ class Fleet:
                 # A finished iteration never changes, and robot j's newest one is asked for
                 # by j and by every robot that reads j's memory: encode it once.
                 self._memory_replies[(robot, q)] = reply
-                while len(self._memory_replies) > _MEMORY_REPLIES * self.n:
-                    self._memory_replies.popitem(last=False)
+                self._memory_reply_bytes += len(reply)
+                while self._memory_reply_bytes > _MEMORY_REPLY_BYTES:
+                    _, evicted = self._memory_replies.popitem(last=False)
+                    self._memory_reply_bytes -= len(evicted)
             query.reply(key, reply)
         finally:
             query.drop()

@@ -172,6 +172,10 @@ class ILDMPCController(RobotController):
         constants[:, n_z:] = self.best_point[ends]
         constants[:, -1] -= steps[-1]
         qp = DenseQP(p, a, lower, upper)
+        # delta_idx counts on DenseQP taking the n_u + n_l unit rows as bounds, so that its
+        # general rows start at the Σ μ row; otherwise the per-sample Δ would land elsewhere.
+        if qp.simple != n_u + n_l:
+            raise AssertionError(f"DenseQP found {qp.simple} bound rows, not {n_u + n_l}")
         cand = np.concatenate([np.zeros(n_u), np.eye(n_l)[0], np.zeros(TERMINAL)])
         w = np.zeros(n_z + TERMINAL)
         return _Horizon(
