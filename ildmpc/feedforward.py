@@ -77,6 +77,63 @@ def local_cost(
     return float(np.sum(x[1:] ** 2) + coupling + epsilon * np.sum(u**2))
 
 
+def _constraints(model: LinearModel, samples: int, n_fixed: int) -> sp.csc_matrix:
+    """The problem's constraint rows, built from index arithmetic in one call (scipy's
+    kron/hstack/vstack spent ~5 ms of Python a robot and iteration on the same matrix):
+
+        dynamics of X, row block t:  δX(t+1) − Â δX(t) − B̂ δU(t) = 0   (3T rows)
+        dynamics of ρ, row t:        δρ(t+1) − δρ(t) − C δU(t) = 0     (T rows)
+        the first n_fixed inputs pinned, then δU ≤ …, then −δU ≤ …     (n_fixed + 4T rows)
+
+    over the columns δU(0 … T−1), δX(1 … T), δρ(1 … T). The stored pattern is the one the
+    sparse constructors made (every entry of B̂ and C, zeros too; Â's nonzeros), so that
+    Clarabel factors the same matrix as before, bit for bit (tests/test_feedforward.py).
+    """
+    n_u, n_x = 2 * samples, 3 * samples
+    t = np.arange(samples)
+    rows: list[NDArray[np.int64]] = []
+    cols: list[NDArray[np.int64]] = []
+    vals: list[FloatArray] = []
+
+    def block(
+        row0: NDArray[np.int64],
+        col0: NDArray[np.int64],
+        m: FloatArray,
+        sign: float,
+        *,
+        whole: bool = False,
+    ) -> None:
+        """sign · m (r × c) at rows row0 + i, columns col0 + j, for each (row0, col0): its
+        nonzero entries, or every entry if whole."""
+        i, j = np.nonzero(np.ones_like(m) if whole else m)
+        rows.append((row0[:, None] + i).ravel())
+        cols.append((col0[:, None] + j).ravel())
+        vals.append(np.tile(sign * m[i, j], len(row0)))
+
+    b, a_hat, c = np.asarray(model.B), np.asarray(model.A), np.asarray(model.C)[None, :]
+    block(3 * t, 2 * t, b, -1.0, whole=True)  # −B̂ δU(t)
+    block(3 * t, n_u + 3 * t, np.eye(3), 1.0)  # δX(t+1)
+    block(3 * t[1:], n_u + 3 * t[:-1], a_hat, -1.0)  # −Â δX(t), t ≥ 1 (δX(0) = 0)
+    r0 = n_x
+    block(r0 + t, 2 * t, c, -1.0, whole=True)  # −C δU(t)
+    block(r0 + t, n_u + n_x + t, np.eye(1), 1.0)  # δρ(t+1)
+    block(r0 + t[1:], n_u + n_x + t[:-1], np.eye(1), -1.0)  # −δρ(t), t ≥ 1
+    r0 += samples
+    inputs = np.arange(n_u)
+    for first, count, sign in (
+        (r0, n_fixed, 1.0),
+        (r0 + n_fixed, n_u, 1.0),
+        (r0 + n_fixed + n_u, n_u, -1.0),
+    ):
+        rows.append(first + inputs[:count])
+        cols.append(inputs[:count])
+        vals.append(np.full(count, sign))
+    shape = (n_x + samples + n_fixed + 2 * n_u, n_u + n_x + samples)
+    return sp.csc_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+    )
+
+
 def whole_iteration_reference(
     model: LinearModel,
     best: StoredIteration,
@@ -111,20 +168,8 @@ def whole_iteration_reference(
             2.0 * (n_c * rho_best[1:] - targets[:, 1:].sum(axis=0)),
         ]
     )
-    # Dynamics, row block t: δX(t+1) − Â δX(t) − B̂ δU(t) = 0, δρ(t+1) − δρ(t) − C δU(t) = 0.
-    eye_t = sp.identity(samples, format="csc")
-    shift = sp.eye(samples, k=-1, format="csc")  # picks δX(t) for row t+1 (δX(0) = 0)
-    dyn_x = sp.hstack(
-        [
-            -sp.kron(eye_t, model.B),
-            sp.kron(eye_t, sp.identity(3)) - sp.kron(shift, model.A),
-            sp.csc_matrix((n_x, n_r)),
-        ]
-    )
-    dyn_r = sp.hstack([-sp.kron(eye_t, model.C[None, :]), sp.csc_matrix((n_r, n_x)), eye_t - shift])
-    box = sp.hstack([sp.identity(n_u), sp.csc_matrix((n_u, n_x + n_r))], format="csr")
     n_fixed = 2 * min(fixed, samples)
-    a = sp.vstack([dyn_x, dyn_r, box[:n_fixed], box, -box], format="csc")
+    a = _constraints(model, samples, n_fixed)
     n_eq = n_x + n_r + n_fixed
     b = np.concatenate([np.zeros(n_eq), u_max - best.u.ravel(), u_max + best.u.ravel()])
     settings = clarabel.DefaultSettings()
