@@ -264,7 +264,11 @@ def test_a_paused_plant_reads_the_commands_that_came_meanwhile_before_holding_on
     """SIGSTOP the plant for four times --cmd-timeout while the agents send their
     commands: once continued, it reads them (none is held) and the run is `simulate`'s."""
     out = tmp_path / "run"
-    argv = launch_argv(out, "--samples", "40", "--iterations", "1", "--cmd-timeout", "0.5")
+    # 3 × 200 samples: the lockstep fleet stands still while its plant is stopped and runs
+    # ~0.1 s between the pauses, so the plant outlives them by far (3 × 40 samples did not
+    # once the fleet got faster: it had finished before the second pause).
+    samples = 200
+    argv = launch_argv(out, "--samples", str(samples), "--iterations", "1", "--cmd-timeout", "0.5")
     with running([*argv, *WAITS]) as proc:
         line_starting(proc, "  iteration 0")
         (plant,) = [pid for pid, name in fleet_processes(proc.pid) if name == "plant"]
@@ -277,6 +281,6 @@ def test_a_paused_plant_reads_the_commands_that_came_meanwhile_before_holding_on
         assert proc.returncode == 0, stderr
     s = summary(out)
     assert [it["held_commands"] for it in s["iterations"]] == [0] * len(s["iterations"])
-    expected = simulate(short_scenario("lane-change", 40), "ildmpc", 1)
+    expected = simulate(short_scenario("lane-change", samples), "ildmpc", 1)
     got = [it["phi"] for it in s["iterations"]]
     np.testing.assert_array_equal(got, [it.phi for it in expected.iterations])
