@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -176,3 +177,22 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return stat[stat.rindex(")") + 2] not in "ZX"
+
+
+# SQLite's write lock held by another process (BEGIN IMMEDIATE) for a given time; it prints
+# "locked" once it has it.
+_HOLD_WRITE_LOCK = textwrap.dedent(
+    """
+    import sqlite3, sys, time
+    conn = sqlite3.connect(sys.argv[1], isolation_level=None)
+    conn.execute("BEGIN IMMEDIATE")
+    print("locked", flush=True)
+    time.sleep(float(sys.argv[2]))
+    conn.execute("ROLLBACK")
+    """
+)
+
+
+def hold_write_lock_argv(path: Path, seconds: float) -> list[str]:
+    """The command line of a process that holds `path`'s SQLite write lock for `seconds`."""
+    return [sys.executable, "-c", _HOLD_WRITE_LOCK, str(path), str(seconds)]

@@ -28,6 +28,7 @@ import pytest
 from netutil import (
     REPO,
     group_members,
+    hold_write_lock_argv,
     launch_argv,
     line_starting,
     running,
@@ -438,24 +439,12 @@ def test_a_damaged_or_truncated_wal_is_detected_not_silently_dropped(tmp_path: P
         assert store.finished() == [0, 1]
 
 
-HOLDER = textwrap.dedent(
-    """
-    import sqlite3, sys, time
-    conn = sqlite3.connect(sys.argv[1], isolation_level=None)
-    conn.execute("BEGIN IMMEDIATE")
-    print("locked", flush=True)
-    time.sleep(float(sys.argv[2]))
-    conn.execute("ROLLBACK")
-    """
-)
-
-
 def test_a_foreign_write_lock_longer_than_five_seconds_is_waited_out(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with running_logged(launch_argv(out, *SHORT, *PATIENT), tmp_path / "stderr") as proc:
         line_starting(proc, "router:")
         # 15 s: well past SQLite's default busy timeout of 5 s, which aborted the run.
-        with running([sys.executable, "-c", HOLDER, str(out / "memory.sqlite"), "15"]) as holder:
+        with running(hold_write_lock_argv(out / "memory.sqlite", 15)) as holder:
             line_starting(holder, "locked")
             proc.communicate(timeout=TIMEOUT)
             holder.communicate(timeout=60)

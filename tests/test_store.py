@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from netutil import hold_write_lock_argv
 
 from ildmpc.memory import INITIAL, LEARNING, Iteration, RobotTrajectory
 from ildmpc.scenario import load_scenario
@@ -364,27 +365,13 @@ def test_a_new_store_appears_whole_and_checks_clean(tmp_path: Path) -> None:
     assert (tmp_path / "memory.sqlite.committed").read_text() == "3\n"
 
 
-HOLD = textwrap.dedent(
-    """
-    import sqlite3, sys, time
-    conn = sqlite3.connect(sys.argv[1], isolation_level=None)
-    conn.execute("BEGIN IMMEDIATE")
-    print("locked", flush=True)
-    time.sleep(float(sys.argv[2]))
-    conn.execute("ROLLBACK")
-    """
-)
-
-
 @pytest.mark.parametrize(("hold_s", "wait_s", "stored"), [(2.0, 60.0, True), (600.0, 1.0, False)])
 def test_a_foreign_write_lock_is_waited_for_then_one_line(
     tmp_path: Path, hold_s: float, wait_s: float, stored: bool
 ) -> None:
     path = tmp_path / "memory.sqlite"
     IterationStore(path).close()
-    holder = subprocess.Popen(
-        [sys.executable, "-c", HOLD, str(path), str(hold_s)], stdout=subprocess.PIPE, text=True
-    )
+    holder = subprocess.Popen(hold_write_lock_argv(path, hold_s), stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
         with IterationStore(path, busy_timeout=wait_s) as store:
