@@ -50,6 +50,7 @@ def _lockstep(reps: int) -> dict[str, float]:
     import zenoh
 
     import agents.agent as agent_module
+    from fleetlink.session import zenoh_config
     from ildmpc import wire
     from ildmpc.iteration import IterationSpec
     from ildmpc.memory import Iteration, RobotTrajectory
@@ -81,14 +82,7 @@ def _lockstep(reps: int) -> dict[str, float]:
             decide_ns[0] += time.thread_time_ns() - t0
 
     agent_module.decide = timed_decide  # type: ignore[attr-defined]
-    conf = zenoh.Config()
-    for key, value in (
-        ("mode", '"peer"'),
-        ("scouting/multicast/enabled", "false"),
-        ("scouting/gossip/enabled", "false"),
-        ("listen/endpoints", "[]"),
-    ):
-        conf.insert_json5(key, value)
+    conf = zenoh_config(mode="peer")  # in-process only: no listener, no scouting
     totals, decides = [], []
     try:
         with zenoh.open(conf) as session:

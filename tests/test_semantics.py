@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from agents.agent import Agent
+from fleetlink.session import zenoh_config
 from ildmpc import wire
 from ildmpc.iteration import IterationSpec
 from ildmpc.memory import INITIAL
@@ -64,14 +65,7 @@ def fresh_agent() -> Iterator[Agent]:
 def _agent(begin: bool) -> Iterator[Agent]:
     dealer = wire.Dealer(bytes(range(32)), RUN, SCENARIO.n, _receivers())
     wire.use_key(dealer.credentials("agent/1"), RUN)
-    conf = zenoh.Config()
-    for key, value in (
-        ("mode", '"peer"'),
-        ("scouting/multicast/enabled", "false"),
-        ("scouting/gossip/enabled", "false"),
-        ("listen/endpoints", "[]"),
-    ):
-        conf.insert_json5(key, value)
+    conf = zenoh_config(mode="peer")  # in-process only: no listener, no scouting
     try:
         with zenoh.open(conf) as session:
             a = Agent(SCENARIO, 0, wire.Keys(RUN), session, plan_timeout=1.0, memory_timeout=1.0)
