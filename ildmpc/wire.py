@@ -348,6 +348,11 @@ class KeyedMac:
         return outer.digest()[:TAG_BYTES]
 
 
+def _relay_tag(mac: KeyedMac, key: str, payload: bytes) -> bytes:
+    """The plant's tag on a copy relayed on radio key `key`: over the key and the payload."""
+    return mac.tag(b"relay\0", key.encode(), b"\0", payload)
+
+
 def _block_header(length: int) -> bytes:
     """msgpack's header of a bin of `length` bytes (the smallest, as msgpack packs it)."""
     if length < 1 << 8:
@@ -397,9 +402,9 @@ class Auth:
         self._send = {name: KeyedMac(key) for name, key in creds.send.items()}
         self._incoming: dict[str, KeyedMac] = {}  # sender → keyed with K(sender → me)
         self._plans: dict[tuple[str, str, int | None], list[tuple[bytes, KeyedMac]]] = {}
-        # Per (origin, kind, sender): the origin's bytes as tagged, and its plan's entries.
-        self._sealing: dict[tuple[str, str, str], tuple[bytes, list[tuple[bytes, KeyedMac]]]] = {}
-        self._origins: dict[str, bytes] = {}  # origin → its bytes as checked (origin ‖ 0)
+        # Per (origin, kind, sender): the tagging plan's entries.
+        self._sealing: dict[tuple[str, str, str], list[tuple[bytes, KeyedMac]]] = {}
+        self._origins: dict[str, bytes] = {}  # origin → its bytes as tagged (origin ‖ 0)
 
     # ------------------------------------------------------------ sending
 
@@ -443,15 +448,14 @@ class Auth:
         """The body packed with its tag block as the map's last entry, `mac`: for each
         receiver (ids ascending) its 4-byte id and 16-byte tag, then the count (2 bytes)."""
         sender, kind = str(body.get("sender")), str(body.get("type"))
-        sealing = self._sealing.get((origin, kind, sender))
-        if sealing is None:
+        plan = self._sealing.get((origin, kind, sender))
+        if plan is None:
             if len(self._sealing) >= _CACHED_ORIGINS:
                 self._sealing.clear()
-            sealing = self._sealing[(origin, kind, sender)] = (
-                origin.encode() + b"\0",
-                self._plan(kind, sender, _robot_in(origin, self.keys._depth)),
+            plan = self._sealing[(origin, kind, sender)] = self._plan(
+                kind, sender, _robot_in(origin, self.keys._depth)
             )
-        prefix, plan = sealing
+        prefix = self._origin_bytes(origin)
         size = len(plan) * ENTRY_BYTES + 2
         body.pop("mac", None)
         body["mac"] = bytes(size)
@@ -461,6 +465,15 @@ class Auth:
             parts += (ident, keyed.tag(prefix, signed))
         parts.append(len(plan).to_bytes(2, "big"))
         return b"".join(parts)
+
+    def _origin_bytes(self, origin: str) -> bytes:
+        """What a tag covers before the message: the origin's bytes and a zero byte."""
+        prefix = self._origins.get(origin)
+        if prefix is None:
+            if len(self._origins) >= _CACHED_ORIGINS:
+                self._origins.clear()
+            prefix = self._origins[origin] = origin.encode() + b"\0"
+        return prefix
 
     def _plan(self, kind: str, sender: str, robot: int | None) -> list[tuple[bytes, KeyedMac]]:
         """Per (kind, sender, robot): the receivers' ids (ascending) and their keyed MACs."""
@@ -478,7 +491,7 @@ class Auth:
     def relay_tag(self, key: str, payload: bytes, to: str) -> bytes:
         """The plant's tag on a copy it relays on radio key `key` to `to` (a Zenoh
         attachment): a republished original, or a copy moved to another key, has none."""
-        return self._send_mac(PLANT, to).tag(b"relay\0", key.encode(), b"\0", payload)
+        return _relay_tag(self._send_mac(PLANT, to), key, payload)
 
     # ------------------------------------------------------------ receiving
 
@@ -506,11 +519,7 @@ class Auth:
         """Raises Rejected(forged) unless `payload` carries, for this process, the tag
         `sender` makes of everything before the tag block; returns the block's size."""
         end, count = self._block(payload)
-        prefix = self._origins.get(origin)
-        if prefix is None:
-            if len(self._origins) >= _CACHED_ORIGINS:
-                self._origins.clear()
-            prefix = self._origins[origin] = origin.encode() + b"\0"
+        prefix = self._origin_bytes(origin)
         self._verify(sender, (prefix, memoryview(payload)[:end]), payload, end, count)
         return len(payload) - end
 
@@ -531,8 +540,7 @@ class Auth:
         `key` for this process."""
         if tag is None or len(tag) != TAG_BYTES:
             raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
-        mac = self._incoming_mac(PLANT).tag(b"relay\0", key.encode(), b"\0", payload)
-        if not hmac.compare_digest(tag, mac):
+        if not hmac.compare_digest(tag, _relay_tag(self._incoming_mac(PLANT), key, payload)):
             raise Rejected(FORGED, "the plant's relay tag is wrong")
 
 
@@ -623,8 +631,9 @@ class Dealer(Auth):
         to = _robot_in(key, self.keys._depth)
         if tag is None or to is None:
             raise Rejected(FORGED, "a copy on a radio key without the plant's relay tag")
-        mac = self._pair(PLANT, agent_name(to)).tag(b"relay\0", key.encode(), b"\0", payload)
-        if not hmac.compare_digest(tag, mac):
+        if not hmac.compare_digest(
+            tag, _relay_tag(self._pair(PLANT, agent_name(to)), key, payload)
+        ):
             raise Rejected(FORGED, "the plant's relay tag is wrong")
 
 
