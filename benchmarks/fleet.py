@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import floor, pattern
+from benchmarks import floor, pattern, procstat
 from fleetlink.options import ScenarioChoice
 from fleetlink.trace import ENV, read_traces
 
@@ -225,46 +225,26 @@ def traced_run(tree: Path, tmp: Path, name: str, n: int, extra: list[str]) -> di
     return result
 
 
-_TCK = os.sysconf("SC_CLK_TCK")
-
-
 def _cpu_of(pid: int) -> tuple[str, float, dict[str, float]] | None:
     """(name, CPU s, CPU s per thread name with its digits stripped) of a live process."""
     try:
         name = Path(f"/proc/{pid}/comm").read_text().strip()
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total = procstat.cpu_s(pid)
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:  # it has just exited
         return None
     threads: dict[str, float] = defaultdict(float)
     for tid in tids:
         try:
-            t = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+            cpu = procstat.stat(f"/proc/{pid}/task/{tid}/stat")[2]
             kind = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip().rstrip("0123456789-")
         except OSError:  # a thread that has just ended
             continue
         # Python threads are all named after the process: the main one is the pid's.
         if kind == "python":
             kind = "other Python threads"  # the drains, the children's watchers
-        threads["main thread" if int(tid) == pid else kind] += (int(t[11]) + int(t[12])) / _TCK
-    return name, (int(fields[11]) + int(fields[12])) / _TCK, dict(threads)
-
-
-def _descendants(root: int) -> list[int]:
-    children: dict[int, list[int]] = defaultdict(list)
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except OSError:
-                continue
-            children[ppid].append(int(entry))
-    found, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        found.append(pid)
-        todo += children.get(pid, [])
-    return found
+        threads["main thread" if int(tid) == pid else kind] += cpu
+    return name, total, dict(threads)
 
 
 class CpuWatch:
@@ -297,7 +277,7 @@ class CpuWatch:
             if stored > seen:
                 seen = stored
                 snap = {}
-                for pid in _descendants(self.proc.pid):
+                for pid in procstat.descendants(self.proc.pid):
                     if (cpu := _cpu_of(pid)) is not None:
                         snap[pid] = cpu
                 self.marks.append((stored, snap))

@@ -45,14 +45,13 @@ import msgpack
 import numpy as np
 import zenoh
 
-from benchmarks import floor
+from benchmarks import floor, procstat
 from fleetlink.options import ScenarioChoice
 from fleetlink.session import EventQueue, free_endpoint, unbatch, zenoh_config
 from ildmpc import wire
 
 ROOT = Path(__file__).resolve().parents[1]
 _BLOCK = zenoh.CongestionControl.BLOCK
-_TCK = os.sysconf("SC_CLK_TCK")
 READY_TIMEOUT_S = 60.0  # a loaded machine starts processes slowly
 WAIT_TIMEOUT_S = 10.0  # no message this long within a run: it is broken, not slow
 
@@ -432,11 +431,6 @@ def _variant(name: str) -> Variant:
 # --------------------------------------------------------------------------- measuring
 
 
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _TCK  # utime + stime
-
-
 def run_variant(variant: Variant, shape: Shape, warm: int, count: int) -> dict[str, Any]:
     """One null-fleet run: its sample periods and each process's CPU per sample."""
     n = len(shape.sources)
@@ -464,10 +458,10 @@ def run_variant(variant: Variant, shape: Shape, warm: int, count: int) -> dict[s
         assert stepping.stdout is not None
         if stepping.stdout.readline().strip() != "warm":
             raise RuntimeError(f"{variant.name}: no warm-up")
-        before = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        before = {name: procstat.cpu_s(p.pid) for name, p in procs.items()}
         if stepping.stdout.readline().strip() != "done":
             raise RuntimeError(f"{variant.name}: the run did not finish")
-        after = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        after = {name: procstat.cpu_s(p.pid) for name, p in procs.items()}
         periods = json.loads(stepping.stdout.readline())
         for name, p in procs.items():
             if p.wait(timeout=30) != 0:

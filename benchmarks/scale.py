@@ -48,8 +48,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from benchmarks import procstat
+
 ROOT = Path(__file__).resolve().parents[1]
-CLOCK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
 # Waits long enough never to fire on a loaded machine: no stale plan, no held command.
 PATIENT = ["--plan-timeout", "60", "--cmd-timeout", "60", "--stall-timeout", "300"]
@@ -68,13 +69,10 @@ class Proc:
 def _stat(pid: int) -> tuple[int, float] | None:
     """(parent pid, utime + stime in seconds) of a live process, or None."""
     try:
-        text = Path(f"/proc/{pid}/stat").read_text()
+        state, ppid, cpu = procstat.stat(f"/proc/{pid}/stat")
     except OSError:
         return None
-    fields = text[text.rindex(")") + 2 :].split()
-    if fields[0] in ("Z", "X"):
-        return None
-    return int(fields[1]), (int(fields[11]) + int(fields[12])) / CLOCK
+    return None if state in ("Z", "X") else (ppid, cpu)
 
 
 def _hwm_kb(pid: int) -> int:
