@@ -220,10 +220,13 @@ def load_scenario(name_or_file: str) -> Scenario:
     return scenario_from_dict(read_toml(path), source=str(path))
 
 
-def read_toml(path: Path, *, max_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
-    """A TOML file's tables (JSON if its name ends in .json), or ScenarioError naming the
-    file: one that cannot be read, is larger than `max_bytes` (checked before reading it),
-    is not UTF-8 text, does not parse, or nests deeper than MAX_NESTING."""
+def read_toml(
+    path: Path, *, max_bytes: int = MAX_FILE_BYTES, json_by_suffix: bool = False
+) -> dict[str, Any]:
+    """A TOML file's tables (with json_by_suffix, JSON if its name ends in .json), or
+    ScenarioError naming the file: one that cannot be read, is larger than `max_bytes`
+    (checked before reading it), is not UTF-8 text, does not parse, or nests deeper than
+    MAX_NESTING."""
     source = str(path)
     try:
         with path.open("rb") as file:
@@ -243,7 +246,7 @@ def read_toml(path: Path, *, max_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
         raise ScenarioError(
             source, "file", f"not UTF-8 text (byte {exc.start}); expected a TOML file"
         ) from None
-    kind = "json" if path.suffix.lower() == ".json" else "toml"
+    kind = "json" if json_by_suffix and path.suffix.lower() == ".json" else "toml"
     try:
         data = json.loads(text) if kind == "json" else tomllib.loads(text)
     except ValueError as exc:  # tomllib.TOMLDecodeError and json.JSONDecodeError

@@ -138,7 +138,8 @@ def radio_from_args(args: argparse.Namespace, scenario: Scenario) -> RadioConfig
     if path is not None:
         source = str(path)
         try:
-            data = read_toml(path)  # bounded in size and nesting, like a scenario file
+            # Bounded in size and nesting like a scenario file; TOML, or JSON by its name.
+            data = read_toml(path, json_by_suffix=True)
         except ScenarioError as exc:
             raise BadInput(f"--radio: {exc}") from None
         if not isinstance(data.get("radio"), dict):
