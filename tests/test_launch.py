@@ -155,7 +155,8 @@ def injections(keys: wire.Keys, q: int, k: int) -> list[tuple[str, bytes]]:
 async def test_bad_messages_in_a_live_run_are_rejected_and_change_nothing(
     tmp_path: Path,
 ) -> None:
-    samples, iterations, run_id = 40, 2, "garbage"
+    # 100 samples: each injection must land inside its iteration, also the last one's.
+    samples, iterations, run_id = 100, 2, "garbage"
     endpoint = free_endpoint()
     out = tmp_path / "run"
     argv = launch_argv(
@@ -193,6 +194,8 @@ async def test_bad_messages_in_a_live_run_are_rejected_and_change_nothing(
             block = zenoh.CongestionControl.BLOCK
             while len(injected) < 3:  # into iterations 1, 2 and 3, a few samples in
                 payload = await asyncio.wait_for(states.get(), TIMEOUT)
+                while not states.empty():  # the newest: a loaded test process lags behind
+                    payload = states.get_nowait()
                 try:
                     msg = wire.decode_state(payload, 0, limits)
                 except wire.Rejected:
