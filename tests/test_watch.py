@@ -137,9 +137,11 @@ def watching(*args: str) -> Iterator[Terminal]:
 
 
 @contextlib.contextmanager
-def launched(scenario: Path, out: Path, endpoint: str, run_id: str) -> Iterator[subprocess.Popen]:
+def launched(
+    scenario: Path, out: Path, endpoint: str, run_id: str, *extra: str
+) -> Iterator[subprocess.Popen]:
     argv = [sys.executable, "-m", "orchestrator", "launch", "--scenario", str(scenario)]
-    argv += ["--listen", endpoint, "--run-id", run_id, "--out", str(out), *LAUNCH_WAITS]
+    argv += ["--listen", endpoint, "--run-id", run_id, "--out", str(out), *LAUNCH_WAITS, *extra]
     proc = subprocess.Popen(
         argv,
         cwd=REPO,
@@ -175,10 +177,12 @@ def robot_rows(screen: str) -> dict[int, list[str]]:
 def test_watch_shows_a_live_run_and_exits_when_it_stops(tmp_path):
     scenario = short_scenario(tmp_path, samples=30)
     endpoint, run_id = free_endpoint(), "watched"
-    # watch first: it waits for the router, then for the run, so it sees all of it.
+    # watch first: it waits for the router, then for the run. The run is paced at Δt of
+    # wall-clock time (3 s an iteration): unpaced, its first two iterations (0.1 s each)
+    # could end while watch was still connecting, and it showed q1's Φ as unknown.
     with (
         watching("--connect", endpoint, "--scenario", str(scenario), "--wait", "60") as term,
-        launched(scenario, tmp_path / "run", endpoint, run_id) as launch,
+        launched(scenario, tmp_path / "run", endpoint, run_id, "--realtime") as launch,
     ):
         running = term.wait_for(lambda s: "running" in s and "sample" in s)
         status = term.wait_exit()
